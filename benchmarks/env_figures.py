@@ -1,0 +1,94 @@
+"""Render the README's pictures of the three environments (docs/env_*.png) and print reference returns.
+
+    python benchmarks/env_figures.py
+
+Each picture is the env's own `render()` output. The printed figures are what a policy has to beat: a random
+policy on each task, and on CarFollowing-v0 the IDM drivers on the planners' evaluation protocol.
+"""
+
+import os
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+import envs  # noqa: E402
+
+DOCS = os.path.join(os.path.dirname(__file__), "..", "docs")
+
+
+def random_return(env_id, episodes=50, **kwargs):
+    env = envs.make_env(env_id, seed=0, **kwargs)
+    totals = []
+    for i in range(episodes):
+        env.reset(seed=i)
+        total, done = 0.0, False
+        while not done:
+            _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+            total, done = total + r, terminated or truncated
+        totals.append(total)
+    return float(np.mean(totals))
+
+
+def save(img_list, titles, name):
+    fig, axes = plt.subplots(1, len(img_list), figsize=(3.2 * len(img_list), 3.4), squeeze=False)
+    for ax, img, title in zip(axes[0], img_list, titles):
+        ax.imshow(img, interpolation="nearest")
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(os.path.join(DOCS, name), dpi=100)
+    plt.close(fig)
+    print(f"wrote docs/{name}")
+
+
+def main():
+    os.makedirs(DOCS, exist_ok=True)
+    balls = envs.HiddenOrderBalls(num_balls=4, render_mode="rgb_array")
+    obs, _ = balls.reset(seed=0)
+    names = ["blue", "green", "grey", "magenta", "orange", "purple"]
+    order = " > ".join(names[b] for b in balls.order)
+    ego = envs.HiddenOrderBalls(num_balls=4, view="egocentric", cell_px=8)
+    ego_obs, _ = ego.reset(seed=0)
+    save([balls.render(), obs.transpose(1, 2, 0), ego_obs.transpose(1, 2, 0)],
+         [f"render()\nhidden order: {order}", "observation, view='full' (3x16x16)",
+          "view='egocentric' (7x7 cells)"], "env_hidden_order_balls.png")
+
+    car = envs.CarFollowing(lead_stops=True, render_mode="rgb_array")
+    obs, _ = car.reset(seed=0)
+    frames, titles = [], []
+    for t in range(40):
+        if t % 13 == 0:
+            frames.append(car.render())
+            titles.append(f"t = {t * car.dt:.2f} s (red: ego, blue: lead)")
+        obs, *_ = car.step(envs.idm_action(obs, 0.4))
+    fig, axes = plt.subplots(len(frames), 1, figsize=(8, 0.9 * len(frames) + 0.4))
+    for ax, img, title in zip(axes, frames, titles):
+        ax.imshow(img, interpolation="nearest", aspect="auto")
+        ax.set_title(title, fontsize=8, loc="left")
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(os.path.join(DOCS, "env_car_following.png"), dpi=100)
+    plt.close(fig)
+    print("wrote docs/env_car_following.png")
+
+    rooms = envs.FourRooms(render_mode="rgb_array")
+    rooms.reset(seed=0)
+    save([rooms.render()], ["FourRooms-v0 (red: agent, green: goal)"], "env_four_rooms.png")
+
+    for n in (2, 4):
+        mean = random_return("HiddenOrderBalls-v0", num_balls=n)
+        print(f"random policy, HiddenOrderBalls-v0 num_balls={n}: mean return {mean:.2f}")
+    print(f"random policy, FourRooms-v0: mean return {random_return('FourRooms-v0'):.3f}")
+    for headway in (0.0, 0.4, 1.5, 7.0):
+        returns, crashed = envs.car_following_protocol(lambda o: envs.idm_action(o, headway))
+        print(f"IDM headway {headway}: CarFollowing-v0 protocol mean return {np.mean(returns):.1f}, "
+              f"crash rate {np.mean(crashed):.2f}")
+
+
+if __name__ == "__main__":
+    main()
