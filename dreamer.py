@@ -1,0 +1,768 @@
+"""DreamerV2: a world model with discrete latents, and an actor-critic trained purely in its imagination.
+
+Paper: "Mastering Atari with Discrete World Models", Danijar Hafner, Timothy Lillicrap, Mohammad Norouzi,
+Jimmy Ba, 2021, arXiv:2010.02193. Also DreamerV1 ("Dream to Control", Hafner et al. 2020, arXiv:1912.01603) for
+the Gaussian latents (`--latent gaussian`) and PlaNet ("Learning Latent Dynamics for Planning from Pixels",
+Hafner et al. 2019, arXiv:1811.04551) for the cross-entropy-method planner (`--planner cem`).
+Reference implementation checked against: danijar/dreamerv2 (`dreamerv2/agent.py`, `nets.py`, `configs.yaml`).
+
+Implementation details:
+ 1. Replay stores one row per env step: observation x_t, the action a_{t-1} that led to it, the reward r_t
+    received on arriving, the continuation flag c_t (0 after a termination) and is_first_t. Windows of T steps are
+    sampled uniformly from the whole stream; at rows with is_first the recurrent state is reset to zeros.
+ 2. Encoder: a CNN for uint8 images (scaled to [-0.5, 0.5], padded to a multiple of 8) or an MLP for vectors.
+ 3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z is 32 variables
+    of 32 classes sampled with straight-through gradients, or (DreamerV1) a diagonal Gaussian, std = softplus + 0.1.
+ 4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
+    continuation (Bernoulli logits).
+ 5. World-model loss = recon + reward + continuation NLL + kl_scale * kl_loss(balance 0.8, free nats on the mean).
+ 6. Imagination starts from every posterior state of the batch (B*T starts), horizon 15, actions from the actor;
+    world-model parameters are frozen (requires_grad off) during behaviour learning.
+ 7. lambda_return: R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H, with d_t = gamma * the
+    predicted continuation of s_{t+1}; values from the slow target critic; loss weights = cumulative discounts.
+ 8. Actor: REINFORCE with the target-critic baseline (discrete), or backpropagation of R_t through the learned
+    dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only. Critic: regression onto R_t.
+    The target critic is a hard copy made every 100 updates.
+ 9. Acting: the posterior is updated with each real observation; actions are sampled in training and the mode is
+    used in evaluation. `--planner cem` replaces the actor with PlaNet's CEM over the model's predicted rewards.
+
+Deviations from the paper and the reference code (all for a 2-core CPU):
+ - Small networks by default (GRU 128, MLPs 2 x 128, 16 x 16 categorical latents, CNN depth 16 on 16x16 images,
+   windows of 16 x 32) instead of 600-1024 units, 32 x 32 latents, 64x64 images and 16 x 50 windows; the paper's
+   sizes are flags away (`--deter 600 --hidden 400 --stoch 32 --classes 32 --seq-len 50`).
+ - A plain GRUCell (no layer norm inside the cell); Adam(W) with the reference's eps, clip and decay, larger rates.
+ - Windows may cross episode boundaries (reset at is_first) instead of being cut inside single episodes.
+ - The tanh-Gaussian's entropy is estimated from the sampled action (-log pi(a|s)), as the reference does by sampling.
+ - CEM defaults are scaled down from PlaNet's 12 x 1000 candidates x 10 iterations to 12 x 200 x 5.
+"""
+
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import os
+import random
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.distributions as td
+import torch.nn as nn
+import torch.nn.functional as F
+
+import envs
+
+
+@dataclass
+class Args:
+    env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
+    num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
+    seed: int = 0  # seeds random, numpy, torch, the env and its action space
+    device: str = "auto"  # auto | cpu | cuda
+    total_steps: int = 40_000  # environment steps
+    prefill: int = 5_000  # random-policy steps before training starts
+    pretrain: int = 100  # updates on the prefill data before the agent acts
+    train_every: int = 5  # environment steps per update
+    batch_size: int = 16  # sequences per update (B)
+    seq_len: int = 32  # steps per sequence (T)
+    deter: int = 128  # GRU state size
+    stoch: int = 16  # latent variables (DreamerV2: 32)
+    classes: int = 16  # classes per latent variable (categorical latents; DreamerV2: 32)
+    latent: str = "categorical"  # categorical (DreamerV2) | gaussian (DreamerV1)
+    hidden: int = 128  # MLP width
+    cnn_depth: int = 16  # channels of the first conv layer
+    kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
+    kl_free: float = 1.0  # free nats, applied to the batch-mean KL
+    kl_scale: float = 1.0  # weight of the KL term
+    horizon: int = 15  # imagination horizon H
+    gamma: float = 0.99  # discount
+    lambda_: float = 0.95  # lambda of the lambda-returns
+    actor_entropy: float = 3e-3  # entropy bonus eta
+    target_every: int = 100  # updates between slow-critic copies
+    model_lr: float = 6e-4  # world-model learning rate
+    actor_lr: float = 2e-4  # actor learning rate
+    critic_lr: float = 3e-4  # critic learning rate
+    planner: str = "actor"  # actor (Dreamer) | cem (PlaNet: plan with the model, no actor)
+    cem_horizon: int = 12  # CEM planning horizon
+    cem_candidates: int = 200  # action sequences per CEM iteration
+    cem_top: int = 20  # elites refit per iteration
+    cem_iters: int = 5  # CEM iterations per env step
+    eval_every: int = 5_000  # environment steps between evaluations
+    eval_episodes: int = 10  # episodes per evaluation (mode actions)
+    log_every: int = 1_000  # environment steps between log lines
+    checkpoint_every: int = 10_000  # environment steps between checkpoints
+    resume: str = ""  # checkpoint path to continue from
+    run_dir: str = ""  # output folder (default runs/dreamer__{env}__{seed}__{time})
+    save_figures: bool = False  # write the open-loop prediction figure into the run folder at the end
+    threads: int = 0  # torch CPU threads (0: torch's default)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    positive = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes", "hidden",
+                "cnn_depth", "horizon", "target_every", "cem_horizon", "cem_candidates", "cem_top", "cem_iters",
+                "eval_every", "eval_episodes", "log_every", "checkpoint_every"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.prefill < args.seq_len:
+        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
+    for name in ["model_lr", "actor_lr", "critic_lr"]:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ["kl_balance", "gamma", "lambda_"]:
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.kl_free < 0 or args.kl_scale < 0 or args.actor_entropy < 0:
+        raise ValueError("--kl-free, --kl-scale and --actor-entropy must be non-negative")
+    if args.cem_top > args.cem_candidates:
+        raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates ({args.cem_candidates})")
+    choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda")}
+    for name, allowed in choices.items():
+        if getattr(args, name) not in allowed:
+            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    if args.env_id not in gym.registry:
+        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
+                         f"InvertedPendulum-v5 or Pendulum-v1")
+    if args.resume and not os.path.isfile(args.resume):
+        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+
+
+# ------------------------------------------------- networks ---------------------------------------------------
+def mlp(inp, hidden, out, layers=2):
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+class Encoder(nn.Module):
+    """x -> e. Images (B, 3, H, W) uint8: a CNN; vectors (B, D): an MLP."""
+
+    def __init__(self, obs_shape, depth, hidden):
+        super().__init__()
+        self.image = len(obs_shape) == 3
+        if self.image:
+            c, h, w = obs_shape
+            self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
+            self.net = nn.Sequential(
+                nn.Conv2d(c, depth, 4, 2, 1), nn.ELU(),  # (B, d, H/2, W/2)
+                nn.Conv2d(depth, 2 * depth, 4, 2, 1), nn.ELU(),  # (B, 2d, H/4, W/4)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1), nn.ELU(), nn.Flatten())  # (B, 4d * H/8 * W/8)
+            self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
+        else:
+            self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
+            self.out_dim = hidden
+
+    def forward(self, x):
+        if self.image:
+            x = F.pad(x.float() / 255.0 - 0.5, (0, self.pad[1], 0, self.pad[0]))
+        return self.net(x)
+
+
+class Decoder(nn.Module):
+    """features -> mean of x (images in [-0.5, 0.5] units, cropped back to the observation's size)."""
+
+    def __init__(self, feat_dim, obs_shape, depth, hidden):
+        super().__init__()
+        self.obs_shape, self.image = obs_shape, len(obs_shape) == 3
+        if self.image:
+            c, h, w = obs_shape
+            self.grid = ((h + (-h) % 8) // 8, (w + (-w) % 8) // 8)
+            self.fc = nn.Linear(feat_dim, 4 * depth * self.grid[0] * self.grid[1])
+            self.net = nn.Sequential(
+                nn.ConvTranspose2d(4 * depth, 2 * depth, 4, 2, 1), nn.ELU(),
+                nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),
+                nn.ConvTranspose2d(depth, c, 4, 2, 1))
+            self.depth = depth
+        else:
+            self.net = mlp(feat_dim, hidden, obs_shape[0])
+
+    def forward(self, feat):
+        if not self.image:
+            return self.net(feat)
+        lead = feat.shape[:-1]
+        x = self.fc(feat).reshape(-1, 4 * self.depth, *self.grid)
+        x = self.net(x)[:, :, :self.obs_shape[1], :self.obs_shape[2]]
+        return x.reshape(*lead, *self.obs_shape)
+
+
+class RSSM(nn.Module):
+    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or Gaussian)."""
+
+    def __init__(self, embed_dim, act_dim, deter, stoch, classes, hidden, latent):
+        super().__init__()
+        self.deter, self.stoch, self.classes, self.latent = deter, stoch, classes, latent
+        self.z_dim = stoch * classes if latent == "categorical" else stoch
+        stats = stoch * classes if latent == "categorical" else 2 * stoch  # logits, or (mean, raw std)
+        self.img_in = nn.Sequential(nn.Linear(self.z_dim + act_dim, hidden), nn.ELU())
+        self.gru = nn.GRUCell(hidden, deter)
+        self.prior_net = mlp(deter, hidden, stats, layers=1)
+        self.post_net = mlp(deter + embed_dim, hidden, stats, layers=1)
+
+    def initial(self, batch, device):
+        return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.z_dim, device=device)
+
+    def sample(self, stats, mode=False):
+        """z from the prior's or posterior's statistics; straight-through one-hot for categorical latents."""
+        if self.latent == "categorical":
+            logits = stats.reshape(*stats.shape[:-1], self.stoch, self.classes)
+            if mode:
+                z = F.one_hot(logits.argmax(-1), self.classes).float()
+            else:
+                z = straight_through_sample(logits)
+            return z.flatten(-2)
+        mean, std = gaussian_stats(stats)
+        return mean if mode else mean + std * torch.randn_like(std)
+
+    def img_step(self, h, z, action, sample=True):
+        """One prior step: h' = GRU(h, [z, a]), z' ~ p(z' | h'). Returns (h', z', prior_stats)."""
+        h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
+        prior = self.prior_net(h)
+        return h, self.sample(prior, mode=not sample), prior
+
+    def obs_step(self, h, z, action, embed, sample=True):
+        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats, prior_stats)."""
+        h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
+        prior = self.prior_net(h)
+        post = self.post_net(torch.cat([h, embed], -1))
+        return h, self.sample(post, mode=not sample), post, prior
+
+    def observe(self, embed, prev_action, is_first):
+        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z, post, prior."""
+        B, T = embed.shape[:2]
+        h, z = self.initial(B, embed.device)
+        out = {"h": [], "z": [], "post": [], "prior": []}
+        for t in range(T):
+            keep = 1.0 - is_first[:, t:t + 1]  # episode start: reset the state (and the action) to zeros
+            h, z, post, prior = self.obs_step(h * keep, z * keep, prev_action[:, t] * keep, embed[:, t])
+            for k, v in zip(out, (h, z, post, prior)):
+                out[k].append(v)
+        return {k: torch.stack(v, 1) for k, v in out.items()}  # each (B, T, ...)
+
+
+class Actor(nn.Module):
+    """pi(a | s): categorical over Discrete actions, or a tanh-transformed Gaussian in [-1, 1]^A."""
+
+    def __init__(self, feat_dim, act_dim, hidden, discrete):
+        super().__init__()
+        self.discrete = discrete
+        self.net = mlp(feat_dim, hidden, act_dim if discrete else 2 * act_dim)
+
+    def dist(self, feat):
+        out = self.net(feat)
+        if self.discrete:
+            return td.OneHotCategorical(logits=out)
+        mean, std = out.chunk(2, -1)
+        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
+        return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
+
+    def mode(self, feat):
+        if self.discrete:
+            logits = self.net(feat)
+            return F.one_hot(logits.argmax(-1), logits.shape[-1]).float()
+        return torch.tanh(5 * torch.tanh(self.net(feat).chunk(2, -1)[0] / 5))
+
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_shape, act_dim, a):
+        super().__init__()
+        self.encoder = Encoder(obs_shape, a.cnn_depth, a.hidden)
+        self.rssm = RSSM(self.encoder.out_dim, act_dim, a.deter, a.stoch, a.classes, a.hidden, a.latent)
+        self.feat_dim = a.deter + self.rssm.z_dim
+        self.decoder = Decoder(self.feat_dim, obs_shape, a.cnn_depth, a.hidden)
+        self.reward = mlp(self.feat_dim, a.hidden, 1)
+        self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
+
+
+# ------------------------------------------------- the maths --------------------------------------------------
+def straight_through_sample(logits):
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    probs = torch.softmax(logits, -1)
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
+    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: exactly one-hot
+
+
+def gaussian_stats(stats):
+    """DreamerV1's Gaussian latent: mean and std = softplus(raw) + 0.1."""
+    mean, raw = stats.chunk(2, -1)
+    return mean, F.softplus(raw) + 0.1
+
+
+def latent_dist(stats, latent, classes):
+    """The distribution over z given the prior's or posterior's statistics (independent over the variables)."""
+    if latent == "categorical":
+        return td.Independent(td.OneHotCategorical(logits=stats.reshape(*stats.shape[:-1], -1, classes)), 1)
+    return td.Independent(td.Normal(*gaussian_stats(stats)), 1)
+
+
+def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32):
+    """KL balancing with free nats (DreamerV2, eq. 2 and section 2.2):
+
+        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
+
+    `post` and `prior` are the statistics of q(z_t | h_t, x_t) and p(z_t | h_t), shape (..., stoch * classes) of
+    logits for categorical latents. Both terms have the value of KL(q || p), but the prior receives `balance` and
+    the posterior `1 - balance` of the gradient; below `free` nats the mean is clamped and passes no gradient.
+    Returns (loss, mean KL value).
+    """
+    def kl(q, p):
+        return td.kl_divergence(latent_dist(q, latent, classes), latent_dist(p, latent, classes)).mean()
+
+    lhs, rhs = kl(post.detach(), prior), kl(post, prior.detach())
+    loss = balance * torch.clamp(lhs, min=free) + (1 - balance) * torch.clamp(rhs, min=free)
+    return loss, lhs.detach()
+
+
+def lambda_return(rewards, values, discounts, lambda_):
+    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
+
+    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0 .. s_H.
+    Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the discounted return
+    bootstrapped with v_H.
+    """
+    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
+    returns, R = [], values[-1]
+    for t in reversed(range(rewards.shape[0])):
+        R = rewards[t] + discounts[t] * ((1 - lambda_) * values[t + 1] + lambda_ * R)
+        returns.append(R)
+    return torch.stack(returns[::-1])
+
+
+@contextmanager
+def frozen(module):
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+# ------------------------------------------------- the agent --------------------------------------------------
+class Dreamer(nn.Module):
+    """World model + actor + critic (+ slow target critic), with one optimizer each."""
+
+    def __init__(self, obs_shape, act_dim, discrete, args):
+        super().__init__()
+        self.args, self.discrete, self.act_dim = args, discrete, act_dim
+        self.wm = WorldModel(obs_shape, act_dim, args)
+        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete)
+        self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
+        self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
+                     "critic": adam(self.critic, args.critic_lr)}
+        self.updates = 0
+
+    def _step(self, name, loss, module):
+        self.opts[name].zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(module.parameters(), 100.0)
+        self.opts[name].step()
+
+    def world_model_loss(self, batch):
+        """Negative ELBO of a (B, T) window. Returns (loss, metrics, posterior states)."""
+        a, wm = self.args, self.wm
+        obs = batch["obs"]
+        B, T = obs.shape[:2]
+        embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
+        states = wm.rssm.observe(embed, batch["prev_action"], batch["is_first"])
+        feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
+        target = obs.float() / 255.0 - 0.5 if obs.dtype == torch.uint8 else obs
+        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
+        reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
+        cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
+        kl, kl_value = kl_loss(states["post"], states["prior"], a.kl_balance, a.kl_free, a.latent, a.classes)
+        loss = recon + reward + cont + a.kl_scale * kl
+        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(), "reward_loss": reward.item(),
+                   "cont_loss": cont.item(), "kl": kl_value.item()}
+        return loss, metrics, states
+
+    def imagine(self, h, z):
+        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and per-step
+        actions, log-probabilities and entropies (H, N, ...) of the policy at s_0 .. s_{H-1}."""
+        feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
+        for _ in range(self.args.horizon):
+            dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
+            action = dist.sample() if self.discrete else dist.rsample()  # rsample: dynamics backprop
+            logp = dist.log_prob(action)
+            h, z, _ = self.wm.rssm.img_step(h, z, action)
+            feats.append(torch.cat([h, z], -1))
+            actions.append(action)
+            logps.append(logp)
+            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one-sample estimate
+        return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+
+    def behaviour_loss(self, h, z, cont_start):
+        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
+        a = self.args
+        with frozen(self.wm):
+            feats, actions, logp, ent = self.imagine(h, z)
+            reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, N)
+            discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, N)
+            value = self.target_critic(feats).squeeze(-1)  # v(s_0 .. s_H): (H+1, N)
+            returns = lambda_return(reward, value, discount, a.lambda_)  # (H, N)
+            # weight_t = P(episode still running at s_t) = c_start * d_0 * ... * d_{t-1}
+            weight = torch.cumprod(torch.cat([cont_start[None], discount[:-1]]), 0).detach()
+            if self.discrete:  # REINFORCE with the target critic as baseline
+                objective = logp * (returns - value[:-1]).detach()
+            else:  # dynamics backpropagation: the gradient of R_t flows through the model into the actions
+                objective = returns
+            actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
+        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
+        metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+                   "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
+        return actor_loss, critic_loss, metrics
+
+    def update(self, batch):
+        """One training step: world model on the batch, then actor and critic from all B*T posterior states."""
+        loss, metrics, states = self.world_model_loss(batch)
+        self._step("model", loss, self.wm)
+        if self.args.planner == "actor":
+            h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
+            actor_loss, critic_loss, behaviour = self.behaviour_loss(h, z, batch["cont"].flatten())
+            self._step("actor", actor_loss, self.actor)
+            self._step("critic", critic_loss, self.critic)
+            metrics.update(behaviour)
+            if self.updates % self.args.target_every == 0:
+                self.target_critic.load_state_dict(self.critic.state_dict())
+        self.updates += 1
+        return metrics
+
+    def initial_state(self, device):
+        h, z = self.wm.rssm.initial(1, device)
+        return h, z, torch.zeros(1, self.act_dim, device=device)
+
+    @torch.no_grad()
+    def act(self, obs, state, explore):
+        """Update the belief with a real observation (1, ...) and choose an action (1, A) in [-1, 1] or one-hot."""
+        h, z, prev_action = state
+        h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
+        if self.args.planner == "cem":
+            return self.cem(h, z, explore), (h, z)
+        feat = torch.cat([h, z], -1)
+        return (self.actor.dist(feat).sample() if explore else self.actor.mode(feat)), (h, z)
+
+    @torch.no_grad()
+    def cem(self, h, z, explore):
+        """PlaNet's planner: refit a distribution over action sequences to the top candidates under the model.
+
+        Score of a sequence = sum_t P(still running) * predicted r_t. Continuous actions: a Gaussian per step,
+        clipped to [-1, 1]; discrete actions: a categorical per step refit to the elites' action frequencies.
+        """
+        a, A = self.args, self.act_dim
+        N, H = a.cem_candidates, a.cem_horizon
+        mean, std = torch.zeros(H, A, device=h.device), torch.ones(H, A, device=h.device)
+        probs = torch.full((H, A), 1.0 / A, device=h.device)
+        for _ in range(a.cem_iters):
+            if self.discrete:
+                actions = F.one_hot(torch.multinomial(probs, N, replacement=True).T, A).float()  # (N, H, A)
+            else:
+                actions = (mean + std * torch.randn(N, H, A, device=h.device)).clamp(-1, 1)
+            hh, zz = h.expand(N, -1), z.expand(N, -1)
+            score, alive = torch.zeros(N, device=h.device), torch.ones(N, device=h.device)
+            for t in range(H):
+                hh, zz, _ = self.wm.rssm.img_step(hh, zz, actions[:, t])
+                feat = torch.cat([hh, zz], -1)
+                score += alive * self.wm.reward(feat).squeeze(-1)
+                alive = alive * torch.sigmoid(self.wm.cont(feat)).squeeze(-1)
+            elite = actions[score.topk(a.cem_top).indices]  # (K, H, A)
+            if self.discrete:
+                probs = 0.95 * elite.mean(0) + 0.05 / A  # keep every action possible
+            else:
+                mean, std = elite.mean(0), elite.std(0) + 1e-3
+        if self.discrete:
+            first = torch.multinomial(probs[0], 1) if explore else probs[0].argmax(-1, keepdim=True)
+            return F.one_hot(first, A).float()
+        first = mean[:1] + (0.3 * torch.randn_like(mean[:1]) if explore else 0.0)  # PlaNet's exploration noise
+        return first.clamp(-1, 1)
+
+
+# ------------------------------------------------- data -------------------------------------------------------
+class Replay:
+    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows sampled uniformly."""
+
+    def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
+        self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
+                     "prev_action": np.zeros((capacity, act_dim), np.float32),
+                     "reward": np.zeros(capacity, np.float32), "cont": np.zeros(capacity, np.float32),
+                     "is_first": np.zeros(capacity, np.float32)}
+        self.size = 0
+
+    def add(self, obs, prev_action, reward, cont, is_first):
+        if self.size == len(self.data["obs"]):
+            raise RuntimeError("replay is full")
+        for k, v in zip(self.data, (obs, prev_action, reward, cont, is_first)):
+            self.data[k][self.size] = v
+        self.size += 1
+
+    def sample(self, batch_size, seq_len, rng, device):
+        starts = rng.integers(0, self.size - seq_len + 1, batch_size)
+        idx = starts[:, None] + np.arange(seq_len)  # (B, T)
+        return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
+
+    def state_dict(self):
+        return {k: torch.from_numpy(v[:self.size].copy()) for k, v in self.data.items()}
+
+    def load_state_dict(self, state):
+        self.size = len(state["obs"])
+        for k, v in state.items():
+            self.data[k][:self.size] = v.numpy()
+
+
+def to_env_action(action, space):
+    """Agent action (one-hot, or in [-1, 1]) -> the env's action."""
+    action = action.squeeze(0).cpu().numpy()
+    if isinstance(space, gym.spaces.Discrete):
+        return int(action.argmax())
+    return (space.low + (action + 1) / 2 * (space.high - space.low)).astype(space.dtype)
+
+
+def from_env_action(action, space):
+    """The env's action -> the agent's encoding (for the random prefill)."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.eye(space.n, dtype=np.float32)[int(action)]
+    return (2 * (action - space.low) / (space.high - space.low) - 1).astype(np.float32)
+
+
+def as_obs(obs):
+    """Images stay uint8; vectors (often float64 from MuJoCo) become float32."""
+    return obs if obs.dtype == np.uint8 else obs.astype(np.float32)
+
+
+def env_kwargs(args):
+    return {"num_balls": args.num_balls} if args.env_id == "HiddenOrderBalls-v0" else {}
+
+
+def evaluate(agent, env, episodes, device, seed):
+    """Mode actions; returns mean return and success rate (info['success'] when the env reports it)."""
+    returns, successes = [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed + i)
+        state, total, done = agent.initial_state(device), 0.0, False
+        while not done:
+            action, (h, z) = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+            obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+            state, total, done = (h, z, action), total + r, terminated or truncated
+        returns.append(total)
+        successes.append(float(info.get("success", False)))
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
+@torch.no_grad()
+def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
+    """Run one evaluation episode; filter the first `context` frames, then predict the rest open loop (prior
+    only, the episode's real actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
+    obs, _ = env.reset(seed=seed)
+    obs = as_obs(obs)
+    frames, actions = [obs], []
+    state = agent.initial_state(device)
+    for _ in range(steps - 1):
+        action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+        state = (h, z, action)
+        obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
+        obs = as_obs(obs)
+        frames.append(obs)
+        actions.append(action)
+        if terminated or truncated:
+            break
+    wm, real = agent.wm, np.stack(frames)
+    h, z, prev = agent.initial_state(device)
+    preds = []
+    for t in range(len(real)):
+        if t < context:  # observed: posterior
+            h, z, _, _ = wm.rssm.obs_step(h, z, prev, wm.encoder(torch.as_tensor(real[t:t + 1], device=device)))
+        else:  # imagined: prior with the real action
+            h, z, _ = wm.rssm.img_step(h, z, prev, sample=False)
+        preds.append(wm.decoder(torch.cat([h, z], -1))[0].cpu().numpy())
+        prev = actions[t] if t < len(actions) else prev
+    pred = np.stack(preds)
+    if real.dtype == np.uint8:
+        pred = np.clip((pred + 0.5) * 255, 0, 255).astype(np.uint8)
+    return real, pred
+
+
+def save_open_loop_figure(real, pred, path, context=5, title=""):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if real.ndim == 4:  # images: a row of real frames over a row of model frames
+        n = min(len(real), 15)
+        fig, axes = plt.subplots(2, n, figsize=(1.1 * n, 2.6), squeeze=False)
+        for t in range(n):
+            for row, frames in enumerate((real, pred)):
+                axes[row, t].imshow(frames[t].transpose(1, 2, 0), interpolation="nearest")
+                axes[row, t].set_xticks([])
+                axes[row, t].set_yticks([])
+            axes[0, t].set_title(f"t={t}" + (" obs" if t < context else ""), fontsize=6)
+        axes[0, 0].set_ylabel("real", fontsize=7)
+        axes[1, 0].set_ylabel("model", fontsize=7)
+    else:  # vectors: each dimension over time
+        fig, axes = plt.subplots(1, real.shape[1], figsize=(2.5 * real.shape[1], 2.2), squeeze=False)
+        for d in range(real.shape[1]):
+            axes[0, d].plot(real[:, d], "k", label="real")
+            axes[0, d].plot(pred[:, d], "r--", label="model")
+            axes[0, d].axvline(context - 0.5, color="grey", lw=0.5)
+            axes[0, d].set_title(f"obs[{d}]", fontsize=8)
+        axes[0, 0].legend(fontsize=6)
+    fig.suptitle(title or f"first {context} frames observed, the rest imagined open loop", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ------------------------------------------------- logging and checkpoints ------------------------------------
+CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
+              "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
+              "actor_entropy", "imag_return"]
+
+
+def save_checkpoint(path, agent, replay, counters, rng):
+    state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
+             "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
+             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash never leaves a half-written checkpoint
+
+
+def load_checkpoint(path, agent, replay, rng):
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    agent.load_state_dict(state["agent"])
+    for k, o in agent.opts.items():
+        o.load_state_dict(state["opts"][k])
+    replay.load_state_dict(state["replay"])
+    rng.bit_generator.state = state["rng"]["numpy"]
+    torch.set_rng_state(state["rng"]["torch"])
+    random.setstate(state["rng"]["python"])
+    agent.updates = state["counters"]["updates"]
+    return state["counters"]
+
+
+# ------------------------------------------------- main -------------------------------------------------------
+def main(args):
+    validate(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
+    eval_env = envs.make_env(args.env_id, **env_kwargs(args))
+    space = env.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    act_dim = space.n if discrete else int(np.prod(space.shape))
+    obs_shape = env.observation_space.shape
+    agent = Dreamer(obs_shape, act_dim, discrete, args).to(device)
+    replay = Replay(2 * args.total_steps + 2, obs_shape, as_obs(env.observation_space.sample()).dtype, act_dim)
+
+    run_dir = args.run_dir or f"runs/dreamer__{args.env_id}__{args.seed}__{int(time.time())}"
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+    counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
+    if args.resume:
+        counters = load_checkpoint(args.resume, agent, replay, rng)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(run_dir)
+    csv_path = os.path.join(run_dir, "metrics.csv")
+    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends its rows
+    log = csv.DictWriter(csv_file, CSV_FIELDS)
+    if csv_file.tell() == 0:
+        log.writeheader()
+
+    obs, _ = env.reset(seed=args.seed + counters["step"])
+    replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
+    state = agent.initial_state(device)
+    start, wall0, step0 = time.time(), counters["wall"], counters["step"]
+    ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
+    final = {}
+    for step in range(counters["step"] + 1, args.total_steps + 1):
+        obs = as_obs(obs)
+        action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
+        if replay.size < args.prefill:  # random prefill (the belief is still updated)
+            action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
+        state = (h, z, action)
+        obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
+        replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
+        ep_return += reward
+        if terminated or truncated:
+            counters["episodes"] += 1
+            recent_returns.append(ep_return)
+            writer.add_scalar("charts/episodic_return", ep_return, step)
+            obs, _ = env.reset()
+            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
+            state, ep_return = agent.initial_state(device), 0.0
+
+        if replay.size >= args.prefill and step % args.train_every == 0:
+            for _ in range(args.pretrain if agent.updates == 0 else 1):
+                metrics = agent.update(replay.sample(args.batch_size, args.seq_len, rng, device))
+        wall = wall0 + time.time() - start
+        if step % args.eval_every == 0 or step == args.total_steps:
+            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)
+            pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
+            writer.add_scalar("charts/eval_return", eval_return, step)
+            writer.add_scalar("charts/eval_success", eval_success, step)
+            final = dict(pending_eval, step=step, wall_min=wall / 60)
+        if step % args.log_every == 0 or step == args.total_steps:
+            sps = (step - step0) / max(time.time() - start, 1e-9)
+            row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
+                   "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
+                   "train_return": np.mean(recent_returns) if recent_returns else "", **pending_eval,
+                   **{k: round(v, 5) for k, v in metrics.items()}}
+            log.writerow(row)
+            csv_file.flush()
+            for k, v in metrics.items():
+                writer.add_scalar(f"losses/{k}", v, step)
+            writer.add_scalar("charts/SPS", sps, step)
+            print(f"step {step} | updates {agent.updates} | return {row['train_return'] or float('nan'):.2f} | "
+                  + " | ".join(f"{k} {v:.2f}" for k, v in pending_eval.items())
+                  + (f" | model {metrics['model_loss']:.2f}" if metrics else "") + f" | {sps:.0f} steps/s",
+                  flush=True)
+            recent_returns, pending_eval = [], {}
+        if step % args.checkpoint_every == 0 or step == args.total_steps:
+            counters.update(step=step, updates=agent.updates, wall=wall)
+            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), agent, replay, counters, rng)
+    if args.save_figures:
+        real, pred = open_loop_prediction(agent, eval_env, device, seed=20_000)
+        save_open_loop_figure(real, pred, os.path.join(run_dir, "open_loop.png"))
+    writer.close()
+    csv_file.close()
+    return dict(final, updates=agent.updates, run_dir=run_dir, **metrics)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Args):
+        flag = "--" + field.name.rstrip("_").replace("_", "-")
+        if field.type is bool or field.type == "bool":
+            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+            parser.add_argument(flag, dest=field.name, type=kind, default=field.default)
+    args = Args(**vars(parser.parse_args(argv)))
+    try:
+        validate(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+if __name__ == "__main__":
+    main(parse_args())

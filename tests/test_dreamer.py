@@ -1,0 +1,306 @@
+"""dreamer.py: lambda-returns, KL balancing, straight-through sampling by hand; world-model fit; smoke runs."""
+
+import csv
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import dreamer
+import envs
+
+TINY = dict(deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, batch_size=4, seq_len=8, horizon=5)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# lambda_return
+# ---------------------------------------------------------------------------------------------------------------
+def _random_case(H=6, B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(H, B, generator=g), torch.randn(H + 1, B, generator=g),
+            torch.rand(H, B, generator=g) * 0.99)
+
+
+def test_lambda_zero_is_one_step_target():
+    r, v, d = _random_case()
+    torch.testing.assert_close(dreamer.lambda_return(r, v, d, 0.0), r + d * v[1:])
+
+
+def test_lambda_one_is_discounted_monte_carlo_with_bootstrap():
+    r, v, d = _random_case()
+    H = r.shape[0]
+    expected = torch.zeros_like(r)
+    for t in range(H):  # sum_k (prod_{t<=j<k} d_j) r_k + (prod_{t<=j<H} d_j) v_H
+        scale = torch.ones_like(r[0])
+        for k in range(t, H):
+            expected[t] += scale * r[k]
+            scale = scale * d[k]
+        expected[t] += scale * v[H]
+    torch.testing.assert_close(dreamer.lambda_return(r, v, d, 1.0), expected)
+
+
+def test_exact_values_make_lambda_irrelevant():
+    r, v, d = _random_case()
+    exact = v.clone()  # v_t = r_t + d_t v_{t+1}: the values are the true returns
+    for t in reversed(range(r.shape[0])):
+        exact[t] = r[t] + d[t] * exact[t + 1]
+    for lam in (0.0, 0.3, 0.95, 1.0):
+        torch.testing.assert_close(dreamer.lambda_return(r, exact, d, lam), exact[:-1])
+
+
+def test_lambda_return_hand_worked_case():
+    # rewards [1, 0, -1, 0, 1], discounts [0.5, 0.9, 1, 0.5, 0.8], values of s_1..s_5 [3, 1, 5, -5, 3], lambda 0.75:
+    # R_4 = 1 + 0.8 (0.25 * 3 + 0.75 * 3)          = 3.4          (R_5 = v_5 = 3)
+    # R_3 = 0 + 0.5 (0.25 * -5 + 0.75 * 3.4)       = 0.65
+    # R_2 = -1 + 1 (0.25 * 5 + 0.75 * 0.65)        = 0.7375
+    # R_1 = 0 + 0.9 (0.25 * 1 + 0.75 * 0.7375)     = 0.7228125
+    # R_0 = 1 + 0.5 (0.25 * 3 + 0.75 * 0.7228125)  = 1.6460546875
+    r = torch.tensor([1.0, 0, -1, 0, 1])
+    d = torch.tensor([0.5, 0.9, 1, 0.5, 0.8])
+    v = torch.tensor([123.0, 3, 1, 5, -5, 3])  # v_0 is never used
+    expected = torch.tensor([1.6460546875, 0.7228125, 0.7375, 0.65, 3.4])
+    torch.testing.assert_close(dreamer.lambda_return(r, v, d, 0.75), expected)
+    out = dreamer.lambda_return(r[:, None, None], v[:, None, None], d[:, None, None], 0.75)  # (H, B, 1)
+    assert out.shape == (5, 1, 1)
+    torch.testing.assert_close(out.flatten(), expected)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# kl_loss
+# ---------------------------------------------------------------------------------------------------------------
+POST_P = [[0.5, 0.5], [0.9, 0.1]]  # two latent variables with two classes each
+PRIOR_P = [[0.25, 0.75], [0.5, 0.5]]
+# KL = 0.5 ln(0.5/0.25) + 0.5 ln(0.5/0.75) + 0.9 ln(0.9/0.5) + 0.1 ln(0.1/0.5)
+HAND_KL = 0.5 * math.log(2) + 0.5 * math.log(2 / 3) + 0.9 * math.log(1.8) + 0.1 * math.log(0.2)
+
+
+def _logits(p):
+    return torch.log(torch.tensor(p)).flatten()[None].requires_grad_(True)  # (1, stoch * classes)
+
+
+def _plain_kl(post, prior):
+    q, lq, lp = (torch.softmax(post.reshape(-1, 2), -1), torch.log_softmax(post.reshape(-1, 2), -1),
+                 torch.log_softmax(prior.reshape(-1, 2), -1))
+    return (q * (lq - lp)).sum()
+
+
+def test_kl_value_is_analytic():
+    loss, value = dreamer.kl_loss(_logits(POST_P), _logits(PRIOR_P), balance=0.8, free=0.0, classes=2)
+    assert value.item() == pytest.approx(HAND_KL, rel=1e-5)
+    assert loss.item() == pytest.approx(HAND_KL, rel=1e-5)  # both balanced terms have the same value
+
+
+def test_kl_balance_splits_the_gradient():
+    alpha = 0.8
+    post, prior = _logits(POST_P), _logits(PRIOR_P)
+    loss, _ = dreamer.kl_loss(post, prior, balance=alpha, free=0.0, classes=2)
+    g_post, g_prior = torch.autograd.grad(loss, (post, prior))
+    post2, prior2 = _logits(POST_P), _logits(PRIOR_P)
+    p_post, p_prior = torch.autograd.grad(_plain_kl(post2, prior2), (post2, prior2))
+    assert p_prior.abs().sum() > 0 and p_post.abs().sum() > 0
+    torch.testing.assert_close(g_prior, alpha * p_prior)
+    torch.testing.assert_close(g_post, (1 - alpha) * p_post)
+
+
+def test_kl_free_nats_clamp_and_stop_the_gradient():
+    post, prior = _logits(POST_P), _logits(PRIOR_P)
+    loss, value = dreamer.kl_loss(post, prior, balance=0.8, free=1.0, classes=2)  # KL 0.51 < 1 nat
+    assert loss.item() == pytest.approx(1.0) and value.item() == pytest.approx(HAND_KL, rel=1e-5)
+    g_post, g_prior = torch.autograd.grad(loss, (post, prior), allow_unused=True)
+    assert all(g is None or torch.all(g == 0) for g in (g_post, g_prior))
+    loss, _ = dreamer.kl_loss(post, prior, balance=0.8, free=0.3, classes=2)  # above the threshold: untouched
+    assert loss.item() == pytest.approx(HAND_KL, rel=1e-5)
+
+
+def test_kl_gaussian_latents():
+    # std = softplus(raw) + 0.1; KL(N(m1, s1) || N(m2, s2)) = ln(s2/s1) + (s1^2 + (m1 - m2)^2) / (2 s2^2) - 1/2
+    m1, r1, m2, r2 = 0.3, 0.2, -0.5, 1.0
+    s1, s2 = math.log1p(math.exp(r1)) + 0.1, math.log1p(math.exp(r2)) + 0.1
+    hand = math.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5
+    _, value = dreamer.kl_loss(torch.tensor([[m1, r1]]), torch.tensor([[m2, r2]]), free=0.0, latent="gaussian")
+    assert value.item() == pytest.approx(hand, rel=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# straight-through sampling
+# ---------------------------------------------------------------------------------------------------------------
+def test_straight_through_forward_is_one_hot_and_gradient_flows():
+    torch.manual_seed(0)
+    logits = torch.randn(5, 3, 4, requires_grad=True)
+    z = dreamer.straight_through_sample(logits)
+    assert set(z.detach().unique().tolist()) <= {0.0, 1.0}
+    torch.testing.assert_close(z.detach().sum(-1), torch.ones(5, 3))
+    w = torch.randn(5, 3, 4)
+    (grad,) = torch.autograd.grad((z * w).sum(), logits)
+    (expected,) = torch.autograd.grad((torch.softmax(logits, -1) * w).sum(), logits)  # d(p)/d(logits)
+    torch.testing.assert_close(grad, expected)
+    assert grad.abs().sum() > 0
+
+
+def test_straight_through_samples_follow_the_probabilities():
+    torch.manual_seed(0)
+    probs = torch.tensor([0.1, 0.2, 0.7])
+    z = dreamer.straight_through_sample(torch.log(probs).expand(40_000, 3))
+    torch.testing.assert_close(z.mean(0), probs, atol=0.01, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# world model and behaviour
+# ---------------------------------------------------------------------------------------------------------------
+def _agent_and_batch(env_id="HiddenOrderBalls-v0", steps=300, **overrides):
+    args = dreamer.Args(**{**TINY, **overrides, "env_id": env_id})
+    torch.manual_seed(0)
+    env = envs.make_env(env_id, seed=0, **dreamer.env_kwargs(args))
+    discrete = hasattr(env.action_space, "n")
+    act_dim = env.action_space.n if discrete else env.action_space.shape[0]
+    obs_shape = env.observation_space.shape
+    agent = dreamer.Dreamer(obs_shape, act_dim, discrete, args)
+    replay = dreamer.Replay(2 * steps, obs_shape, dreamer.as_obs(env.observation_space.sample()).dtype, act_dim)
+    obs, _ = env.reset(seed=0)
+    replay.add(dreamer.as_obs(obs), np.zeros(act_dim), 0.0, 1.0, 1.0)
+    for _ in range(steps):
+        a = env.action_space.sample()
+        obs, r, term, trunc, _ = env.step(a)
+        replay.add(dreamer.as_obs(obs), dreamer.from_env_action(a, env.action_space), r, 0.0 if term else 1.0, 0.0)
+        if term or trunc:
+            obs, _ = env.reset()
+            replay.add(dreamer.as_obs(obs), np.zeros(act_dim), 0.0, 1.0, 1.0)
+    batch = replay.sample(args.batch_size, args.seq_len, np.random.default_rng(0), "cpu")
+    return agent, batch
+
+
+def test_world_model_overfits_a_fixed_batch():
+    agent, batch = _agent_and_batch(model_lr=3e-3, kl_free=0.0)
+    losses = []
+    for _ in range(60):
+        loss, metrics, _ = agent.world_model_loss(batch)
+        agent._step("model", loss, agent.wm)
+        losses.append(loss.item())
+    assert np.isfinite(losses).all()
+    assert losses[-1] < losses[0] / 4  # the loss falls by at least 4x in 60 steps
+
+
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_behaviour_updates_leave_the_world_model_unchanged(env_id):
+    agent, batch = _agent_and_batch(env_id, steps=250)
+    _, _, states = agent.world_model_loss(batch)
+    before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
+    actor_before = [p.clone() for p in agent.actor.parameters()]
+    h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
+    for _ in range(3):
+        actor_loss, critic_loss, metrics = agent.behaviour_loss(h, z, batch["cont"].flatten())
+        agent._step("actor", actor_loss, agent.actor)
+        agent._step("critic", critic_loss, agent.critic)
+    assert all(torch.equal(before[k], v) for k, v in agent.wm.state_dict().items())
+    assert all(p.grad is None for p in agent.wm.parameters())
+    assert all(p.requires_grad for p in agent.wm.parameters())  # unfrozen again afterwards
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
+    assert np.isfinite(list(metrics.values())).all()
+
+
+def test_episode_start_resets_the_state_inside_a_window():
+    agent, batch = _agent_and_batch()
+    embed = agent.wm.encoder(batch["obs"].flatten(0, 1)).unflatten(0, batch["obs"].shape[:2]).detach()
+    is_first = torch.zeros(embed.shape[:2])
+    is_first[:, 4] = 1.0
+    torch.manual_seed(1)
+    a = agent.wm.rssm.observe(embed, batch["prev_action"], is_first)
+    changed = embed.clone()
+    changed[:, :4] += 5.0  # a different previous episode
+    torch.manual_seed(1)
+    b = agent.wm.rssm.observe(changed, batch["prev_action"], is_first)
+    assert not torch.allclose(a["h"][:, 3], b["h"][:, 3])
+    torch.testing.assert_close(a["h"][:, 4:], b["h"][:, 4:])  # nothing before the episode start leaks through
+
+
+def test_replay_rows_align_actions_with_observations():
+    replay = dreamer.Replay(10, (1,), np.float32, 2)
+    replay.add([0.0], [0, 0], 0.0, 1.0, 1.0)  # reset: no previous action
+    replay.add([1.0], [1, 0], 0.5, 1.0, 0.0)  # x_1 reached with a_0, reward r_1
+    replay.add([2.0], [0, 1], 1.5, 0.0, 0.0)  # x_2 terminal
+    batch = replay.sample(1, 3, np.random.default_rng(0), "cpu")
+    np.testing.assert_array_equal(batch["obs"][0, :, 0], [0, 1, 2])
+    np.testing.assert_array_equal(batch["prev_action"][0], [[0, 0], [1, 0], [0, 1]])
+    np.testing.assert_array_equal(batch["cont"][0], [1, 1, 0])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# acting, planning, checkpoints, main
+# ---------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_cem_planner_acts_with_the_right_shape(env_id):
+    agent, batch = _agent_and_batch(env_id, planner="cem", cem_candidates=16, cem_top=4, cem_iters=2,
+                                    cem_horizon=4)
+    action, (h, z) = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=False)
+    assert action.shape == (1, agent.act_dim)
+    if agent.discrete:
+        assert action.sum() == 1 and set(action.unique().tolist()) <= {0.0, 1.0}
+    else:
+        assert action.abs().max() <= 1
+
+
+def _tiny_main_args(tmp_path, env_id="HiddenOrderBalls-v0", **kw):
+    values = dict(TINY, env_id=env_id, total_steps=240, prefill=100, pretrain=2, train_every=10, eval_every=240,
+                  eval_episodes=1, log_every=80, checkpoint_every=120, run_dir=str(tmp_path / "run"))
+    values.update(kw)
+    return dreamer.Args(**values)
+
+
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
+    out = dreamer.main(_tiny_main_args(tmp_path / "a", env_id))
+    for k in ("model_loss", "kl", "actor_loss", "critic_loss", "eval_return"):
+        assert np.isfinite(out[k]), k
+    again = dreamer.main(_tiny_main_args(tmp_path / "b", env_id))
+    assert out["model_loss"] == again["model_loss"] and out["actor_loss"] == again["actor_loss"]  # same seed
+    rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
+    assert [int(r["step"]) for r in rows] == [80, 160, 240]
+
+
+def test_checkpoint_round_trip_and_resume(tmp_path):
+    args = _tiny_main_args(tmp_path, save_figures=True)
+    dreamer.main(args)
+    run = tmp_path / "run"
+    assert (run / "open_loop.png").exists()
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    agents = []
+    for _ in range(2):
+        agent = dreamer.Dreamer(env.observation_space.shape, 4, True, args)
+        replay = dreamer.Replay(1000, env.observation_space.shape, np.uint8, 4)
+        counters = dreamer.load_checkpoint(str(run / "checkpoint.pt"), agent, replay, np.random.default_rng())
+        agents.append(agent)
+    assert counters["step"] == 240 and replay.size > 240
+    obs = torch.as_tensor(env.reset(seed=3)[0])[None]
+    actions = []
+    for agent in agents:
+        torch.manual_seed(5)
+        actions.append(agent.act(obs, agent.initial_state("cpu"), explore=False)[0])
+    torch.testing.assert_close(actions[0], actions[1])
+    resumed = dreamer.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
+    assert resumed["step"] == 320 and resumed["updates"] > counters["updates"]
+    steps = [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
+    assert steps == [80, 160, 240, 320]  # continued where it stopped
+
+
+def test_open_loop_prediction_shapes():
+    agent, _ = _agent_and_batch()
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=0, context=3, steps=10)
+    assert real.shape == pred.shape == (10, 3, 16, 16) and pred.dtype == np.uint8
+
+
+@pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
+                                       (["--planner", "foo"], "--planner"), (["--total-steps", "-5"], "--total-steps"),
+                                       (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma")])
+def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit):
+        dreamer.parse_args(argv)
+    assert flag in capsys.readouterr().err
+
+
+def test_gaussian_latents_run():
+    agent, batch = _agent_and_batch(latent="gaussian", stoch=6)
+    loss, metrics, states = agent.world_model_loss(batch)
+    assert states["z"].shape[-1] == 6 and np.isfinite(loss.item())
