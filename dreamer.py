@@ -83,7 +83,7 @@ class Args:
     lambda_: float = 0.95  # lambda of the lambda-returns
     actor_entropy: float = 3e-3  # entropy bonus eta
     target_every: int = 100  # updates between slow-critic copies
-    model_lr: float = 6e-4  # world-model learning rate
+    model_lr: float = 1e-3  # world-model learning rate
     actor_lr: float = 2e-4  # actor learning rate
     critic_lr: float = 3e-4  # critic learning rate
     planner: str = "actor"  # actor (Dreamer) | cem (PlaNet: plan with the model, no actor)
@@ -166,30 +166,28 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x (images in [-0.5, 0.5] units, cropped back to the observation's size)."""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
+    (in [-0.5, 0.5] units); vectors: an MLP. (A deep stack of transposed convs from a 1x1 or 2x2 map learns
+    the small sprites of 16x16 images far more slowly: placing an object from a code is hard for convolutions.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
         self.obs_shape, self.image = obs_shape, len(obs_shape) == 3
         if self.image:
             c, h, w = obs_shape
-            self.grid = ((h + (-h) % 8) // 8, (w + (-w) % 8) // 8)
-            self.fc = nn.Linear(feat_dim, 4 * depth * self.grid[0] * self.grid[1])
+            self.grid = (2 * depth, (h + 1) // 2, (w + 1) // 2)
             self.net = nn.Sequential(
-                nn.ConvTranspose2d(4 * depth, 2 * depth, 4, 2, 1), nn.ELU(),
-                nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),
-                nn.ConvTranspose2d(depth, c, 4, 2, 1))
-            self.depth = depth
+                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid), nn.ELU(),  # (N, 2d, H/2, W/2)
+                nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),  # (N, d, H, W)
+                nn.Conv2d(depth, c, 3, 1, 1))  # (N, c, H, W)
         else:
             self.net = mlp(feat_dim, hidden, obs_shape[0])
 
     def forward(self, feat):
         if not self.image:
             return self.net(feat)
-        lead = feat.shape[:-1]
-        x = self.fc(feat).reshape(-1, 4 * self.depth, *self.grid)
-        x = self.net(x)[:, :, :self.obs_shape[1], :self.obs_shape[2]]
-        return x.reshape(*lead, *self.obs_shape)
+        x = self.net(feat.reshape(-1, feat.shape[-1]))[:, :, :self.obs_shape[1], :self.obs_shape[2]]
+        return x.reshape(*feat.shape[:-1], *self.obs_shape)
 
 
 class RSSM(nn.Module):
