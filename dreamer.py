@@ -177,7 +177,8 @@ class Decoder(nn.Module):
             c, h, w = obs_shape
             self.grid = (2 * depth, (h + 1) // 2, (w + 1) // 2)
             self.net = nn.Sequential(
-                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid), nn.ELU(),  # (N, 2d, H/2, W/2)
+                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid),  # (N, 2d, H/2, W/2)
+                nn.ELU(),
                 nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),  # (N, d, H, W)
                 nn.Conv2d(depth, c, 3, 1, 1))  # (N, c, H, W)
         else:

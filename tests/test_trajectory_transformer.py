@@ -1,0 +1,185 @@
+"""trajectory_transformer.py: discretization, tokens, loss and beam search by hand; cache equals recompute."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import trajectory_transformer as tt
+
+TINY = dict(n_layer=2, n_head=2, n_embd=32, dropout=0.0)
+
+
+def test_uniform_round_trip_error_is_at_most_half_a_bin():
+    data = np.random.default_rng(0).uniform(-3, 5, size=(1000, 2))
+    disc = tt.Discretizer(data, 20, "uniform")
+    lo, hi = data.min(0), data.max(0)  # the fitted range
+    x = np.random.default_rng(1).uniform(lo, hi, size=(500, 2))
+    err = np.abs(disc.decode(disc.encode(x)) - x)
+    assert np.all(err.max(0) <= (hi - lo) / 20 / 2 + 1e-9)
+    assert disc.decode(disc.encode(x)).shape == x.shape
+
+
+def test_quantile_bins_hold_equal_shares():
+    data = np.random.default_rng(0).exponential(size=(1000, 3))  # skewed: uniform bins would be very uneven
+    disc = tt.Discretizer(data, 10, "quantile")
+    for d in range(3):
+        counts = np.bincount(disc.encode(data)[:, d], minlength=10)
+        assert counts.min() >= 99 and counts.max() <= 101
+
+
+def test_out_of_range_values_clip_to_the_end_bins():
+    disc = tt.Discretizer(np.linspace(0, 1, 101)[:, None], 10, "uniform")
+    np.testing.assert_array_equal(disc.encode(np.array([[-5.0], [0.0], [1.0], [7.0]]))[:, 0], [0, 0, 9, 9])
+    assert disc.decode(np.array([[9]]))[0, 0] == pytest.approx(0.95)  # the last bin's midpoint
+
+
+def test_returns_to_go_and_joined_transitions_by_hand():
+    # rewards [1, 2, 3], gamma 0.5: V_2 = 0, V_1 = r_2 = 3, V_0 = r_1 + 0.5 r_2 = 3.5 (r_t itself excluded)
+    np.testing.assert_allclose(tt.returns_to_go(np.array([1.0, 2.0, 3.0]), 0.5), [3.5, 3.0, 0.0])
+    data = {"observations": np.array([[10.0], [11.0], [12.0]]), "actions": np.array([[0.1], [0.2], [0.3]]),
+            "rewards": np.array([1.0, 2.0, 3.0]), "next_observations": np.array([[11.0], [12.0], [13.0]]),
+            "terminals": np.array([False, False, True]), "timeouts": np.array([False, False, False])}
+    episodes, _ = tt.episode_transitions(data, 0.5, termination_penalty=-10.0)
+    # the terminal's reward gets the penalty: rewards [1, 2, -7] -> V = [2 - 3.5, -7, 0]
+    np.testing.assert_allclose(episodes[0], [[10, 0.1, 1, -1.5], [11, 0.2, 2, -7], [12, 0.3, -7, 0]], rtol=1e-6)
+
+
+def test_token_offsets_by_hand():
+    # D = 4 dims per transition, 10 bins: position p holds dimension p % 4, so its id is bin + (p % 4) * 10
+    bins = torch.tensor([[3, 0, 9, 5, 1, 2]])
+    np.testing.assert_array_equal(tt.token_ids(bins, 0, 4, 10), [[3, 10, 29, 35, 1, 12]])
+    np.testing.assert_array_equal(tt.token_ids(bins[:, :2], 3, 4, 10), [[33, 0]])  # starting at position 3
+
+
+def test_loss_is_the_weighted_cross_entropy_by_hand():
+    logits = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [0.0, 1.0]]])  # (B=1, L=3, n_bins=2)
+    targets = torch.tensor([[0, 1, 1]])
+    mask = torch.tensor([[1.0, 1.0, 0.0]])  # the last token is padding
+    weights = torch.tensor([1.0, 5.0, 1.0])
+    # CE_0 = ln 2; CE_1 = -ln(1 / (1 + e^2)) = ln(1 + e^2); weighted mean over the 2 unmasked tokens
+    hand = (math.log(2) + 5 * math.log(1 + math.e ** 2)) / 2
+    assert tt.tt_loss(logits, targets, mask, weights).item() == pytest.approx(hand, rel=1e-6)
+
+
+def test_filter_cdf_drops_the_unlikely_tail():
+    logits = torch.log(torch.tensor([[0.1, 0.4, 0.2, 0.3]]))
+    # ascending: 0.1, 0.2, 0.3, 0.4 with cumulative 0.1, 0.3, 0.6, 1.0: the bins below 0.6 (0.1 and 0.2) go
+    probs = tt.filter_cdf(logits, 0.6).softmax(-1)
+    torch.testing.assert_close(probs, torch.tensor([[0.0, 4 / 7, 0.0, 3 / 7]]))
+
+
+def test_beam_search_finds_the_most_likely_sequence():
+    # A hand-built chain: p(first) = [0.6, 0.4]; after 0 -> [0.5, 0.5]; after 1 -> [0.95, 0.05].
+    # Greedy takes 0 then 0 or 1 (p = 0.3); the best sequence is 1, 0 (p = 0.38).
+    table = torch.log(torch.tensor([[0.5, 0.5], [0.95, 0.05]]))
+
+    def step(token, cache):
+        return table[token], cache
+
+    first = torch.log(torch.tensor([[0.6, 0.4]]))
+    cache = {"kv": [], "pos": torch.zeros(1)}
+    seqs, logp = tt.beam_search(step, first, cache, 2, beam_width=2)
+    assert seqs[0].tolist() == [1, 0] and logp[0].item() == pytest.approx(math.log(0.38))
+    greedy, _ = tt.beam_search(step, first, cache, 2, beam_width=1)
+    assert greedy[0, 0].item() == 0  # a beam of one is greedy and misses it
+
+
+def _model(D=5, n_bins=7, block=30, goal_dim=0):
+    torch.manual_seed(0)
+    return tt.GPT(D, n_bins, block, goal_dim=goal_dim, **TINY).eval()
+
+
+@pytest.mark.parametrize("goal_dim", [0, 2])
+def test_cached_decoding_equals_recomputation(goal_dim):
+    model = _model(goal_dim=goal_dim)
+    for p in model.parameters():  # the zero-initialised positions would hide position bugs
+        torch.nn.init.normal_(p, std=0.3)
+    bins = torch.randint(0, 7, (3, 23))
+    goal = torch.randint(0, 7, (3, goal_dim)) if goal_dim else None
+    with torch.no_grad():
+        full, _ = model(bins, 0, model.encode_goal(goal) if goal_dim else None)
+        logits, cache = model(bins[:, :6], 0, model.encode_goal(goal) if goal_dim else None)
+        pieces = [logits]
+        for t in range(6, 23):
+            logits, cache = model(bins[:, t:t + 1], t, cache)
+            pieces.append(logits)
+    torch.testing.assert_close(torch.cat(pieces, 1), full, atol=1e-5, rtol=1e-5)
+
+
+def test_attention_is_causal_and_hides_value_tokens():
+    model = _model()
+    bins = torch.randint(0, 7, (1, 20))
+    with torch.no_grad():
+        base, _ = model(bins, 0)
+        future = bins.clone()
+        future[0, 12] = (future[0, 12] + 1) % 7
+        changed, _ = model(future, 0)
+        value = bins.clone()
+        value[0, 9] = (value[0, 9] + 3) % 7  # position 9 is a value token (9 % 5 == 4)
+        hidden, _ = model(value, 0)
+    torch.testing.assert_close(changed[:, :12], base[:, :12])  # nothing before the change moves
+    assert not torch.allclose(changed[:, 12:], base[:, 12:])
+    mask = torch.ones(20, dtype=torch.bool)
+    mask[9] = False  # only the value token's own output changes: no other token attends to it
+    torch.testing.assert_close(hidden[:, mask], base[:, mask])
+
+
+def _tiny_args(tmp_path, **kw):
+    values = dict(TINY, dataset_steps=1500, batch_size=16, train_steps=40, warmup=5, log_every=20,
+                  checkpoint_every=20, eval_episodes=1, beam_width=4, horizon=2, context=2, n_bins=16,
+                  run_dir=str(tmp_path / "run"))
+    values.update(kw)
+    return tt.Args(**values)
+
+
+def test_training_lowers_the_loss_on_a_fixed_batch():
+    data = tt.envs.car_following_dataset(2000, seed=0)
+    episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
+    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    windows = tt.Windows(episodes, disc, 4)
+    bins, mask, _ = windows.sample(16, np.random.default_rng(0))
+    torch.manual_seed(0)
+    model = tt.GPT(7, 16, 28, **TINY)
+    opt = tt.make_optimizer(model, tt.Args(lr=3e-3))
+    weights = torch.as_tensor(tt.token_weights(4, 1, 5.0))
+    losses = []
+    for _ in range(40):
+        loss = tt.batch_loss(model, bins, mask, None, weights)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]
+
+
+@pytest.mark.parametrize("kw", [dict(task="offline_rl"), dict(dataset="car_following_idm", task="imitation"),
+                                dict(dataset="four_rooms", task="goal", strategy="uniform")])
+def test_main_smoke_runs_plan_valid_actions(tmp_path, kw):
+    out = tt.main(_tiny_args(tmp_path, **kw))
+    assert np.isfinite(out["loss"]) and np.isfinite(out["eval_return"])
+
+
+def test_checkpoint_round_trip_and_resume(tmp_path):
+    args = _tiny_args(tmp_path, task="offline_rl", eval_episodes=1)
+    tt.main(args)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    model = tt.GPT(7, 16, 28, **TINY)
+    model.load_state_dict(state["model"])
+    again = tt.GPT(7, 16, 28, **TINY)
+    again.load_state_dict(state["model"])
+    bins = torch.randint(0, 16, (2, 27))
+    torch.testing.assert_close(model.eval()(bins)[0], again.eval()(bins)[0])
+    assert state["step"] == 40
+    resumed = tt.main(_tiny_args(tmp_path, train_steps=60, resume=str(tmp_path / "run" / "checkpoint.pt")))
+    assert resumed["step"] == 60
+
+
+@pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
+                                       (["--strategy", "log"], "--strategy"), (["--task", "goal"], "--task"),
+                                       (["--n-embd", "30", "--n-head", "4"], "--n-embd")])
+def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit):
+        tt.parse_args(argv)
+    assert flag in capsys.readouterr().err

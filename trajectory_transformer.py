@@ -1,0 +1,616 @@
+"""Trajectory Transformer: offline RL, imitation and goal reaching as sequence modelling over discretized tokens.
+
+Paper: "Offline Reinforcement Learning as One Big Sequence Modeling Problem", Michael Janner, Qiyang Li,
+Sergey Levine, 2021, arXiv:2106.02039. Reference implementation checked against: jannerm/trajectory-transformer
+(`trajectory/models/transformers.py`, `trajectory/utils/discretization.py`, `trajectory/search/core.py`).
+
+Implementation details:
+ 1. A transition is `[s (N dims), a (M dims), r, V]`, each scalar one token; `V_t = sum_{k>t} gamma^(k-t-1) r_k`
+    is the discounted return-to-go *excluding* r_t (gamma 0.99), computed per episode.
+ 2. `Discretizer(data, n_bins, strategy)`: per dimension, quantile bins (equal data mass, the reference's only
+    kind) or uniform bins (equal width); `encode` -> bin index, `decode` -> bin midpoint; values outside the fitted
+    range clip to the end bins. Token id = bin + d * n_bins for dimension d of the transition.
+ 3. Episode ends: training windows never cross an episode's end; tokens past the end are padding that the loss
+    masks out (the reference instead fills them with a stop token that stays in the loss; a mask means the model
+    never spends capacity on padding, and planning never needs a stop token).
+ 4. GPT in nanoGPT style: pre-LN blocks, learned positions (zero init), causal attention that also hides every
+    value token from every query (the reference's `mask[:, T-1::T] = 0`: value inputs are placeholders when
+    planning), one output head per position within the transition, predicting the bins of the next token.
+ 5. Loss: teacher-forced cross-entropy per token, action tokens weighted 5, averaged over unmasked tokens.
+    AdamW (0.9, 0.95), weight decay 0.1 on matrices only, linear warm-up then cosine decay to 10%, clip 1.0.
+ 6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context` transitions.
+    Training windows are `context + horizon` transitions, so a plan never runs past the positions it learned.
+ 7. Decoding is batched over beams with a key-value cache: each new token costs one position, not a recompute.
+    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token by token.
+    - goal reaching: the goal's state tokens (own embedding and positions) are placed before the trajectory.
+    - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample the action
+      tokens after an inverse top-p cut (drop the least likely bins holding 60% of the mass), take reward and value
+      as expectations over their predicted bins, rank beams by sum_t gamma^t r_t + gamma^T V_T, then decode the
+      next state greedily. The first action of the best beam is executed and the plan is redone every step.
+
+Deviations: a loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping the
+input during planning (6); a key-value cache (7) where the reference recomputes the whole prefix for every token;
+the value placeholder of context transitions is the bin of 0 (the model never attends to it either way).
+"""
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import envs
+
+
+@dataclass
+class Args:
+    dataset: str = "car_following"  # car_following | car_following_idm | four_rooms | PATH.npz | minari:ID
+    env_id: str = ""  # env to evaluate in (default: the dataset's own env)
+    task: str = "offline_rl"  # offline_rl | imitation | goal
+    dataset_steps: int = 100_000  # transitions generated for the built-in datasets
+    seed: int = 0  # seeds random, numpy, torch, the dataset and the env
+    device: str = "auto"  # auto | cpu | cuda
+    n_bins: int = 100  # bins per dimension
+    strategy: str = "quantile"  # quantile | uniform
+    gamma: float = 0.99  # discount of the return-to-go and of the planner
+    termination_penalty: float = 0.0  # added to the reward of real terminals (the reference: -100 on D4RL)
+    n_layer: int = 4  # transformer blocks
+    n_head: int = 4  # attention heads
+    n_embd: int = 128  # embedding width
+    dropout: float = 0.1  # dropout in attention and MLPs
+    max_tokens: int = 512  # the context cap in tokens
+    batch_size: int = 256  # windows per update
+    train_steps: int = 4_000  # updates (the offline equivalent of --total-steps)
+    lr: float = 6e-4  # peak learning rate
+    warmup: int = 400  # linear warm-up updates
+    weight_decay: float = 0.1  # on matrices only
+    action_weight: float = 5.0  # loss weight of action tokens
+    horizon: int = 5  # planned transitions
+    context: int = 5  # real transitions kept as context
+    beam_width: int = 32  # beams kept
+    n_expand: int = 2  # samples per beam and planned transition (offline RL)
+    cdf_act: float = 0.6  # inverse top-p cut for sampled action tokens
+    eval_episodes: int = 100  # evaluation episodes
+    log_every: int = 200  # updates between log lines
+    checkpoint_every: int = 1_000  # updates between checkpoints
+    resume: str = ""  # checkpoint to continue training from
+    run_dir: str = ""  # output folder (default runs/trajectory_transformer__{dataset}__{seed}__{time})
+    threads: int = 0  # torch CPU threads (0: torch's default)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens", "batch_size",
+                 "train_steps", "horizon", "context", "beam_width", "n_expand", "eval_episodes", "log_every",
+                 "checkpoint_every"]:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.n_bins < 2:
+        raise ValueError(f"--n-bins must be at least 2, got {args.n_bins}")
+    if args.n_embd % args.n_head:
+        raise ValueError(f"--n-embd ({args.n_embd}) must be divisible by --n-head ({args.n_head})")
+    if not 0 <= args.gamma <= 1 or not 0 <= args.cdf_act < 1 or not 0 <= args.dropout < 1:
+        raise ValueError("--gamma must be in [0, 1], --cdf-act and --dropout in [0, 1)")
+    if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0:
+        raise ValueError("--lr must be positive, --warmup and --weight-decay non-negative")
+    choices = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
+               "device": ("auto", "cpu", "cuda")}
+    for name, allowed in choices.items():
+        if getattr(args, name) not in allowed:
+            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    builtin = ("car_following", "car_following_idm", "four_rooms")
+    if args.dataset not in builtin and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
+        raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing .npz file, "
+                         f"got {args.dataset!r}")
+    if args.task == "goal" and args.dataset != "four_rooms":
+        raise ValueError("--task goal needs --dataset four_rooms (goals are FourRooms cells)")
+    if args.resume and not os.path.isfile(args.resume):
+        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+
+
+# ------------------------------------------------- tokens -----------------------------------------------------
+def returns_to_go(rewards, gamma):
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an episode)."""
+    values, running = np.zeros(len(rewards), np.float64), 0.0
+    for t in reversed(range(len(rewards))):
+        values[t] = running
+        running = rewards[t] + gamma * running
+    return values.astype(np.float32)
+
+
+class Discretizer:
+    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of the data;
+    uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped); decode(bin) -> midpoint."""
+
+    def __init__(self, data, n_bins, strategy="quantile"):
+        data = np.asarray(data, np.float64)
+        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max included)
+            edges = np.quantile(data, np.linspace(0, 1, n_bins + 1), axis=0)
+        elif strategy == "uniform":
+            edges = np.linspace(data.min(0), data.max(0), n_bins + 1)
+        else:
+            raise ValueError(f"strategy must be 'quantile' or 'uniform', got {strategy!r}")
+        self.edges, self.n_bins = edges.T.copy(), n_bins  # (dims, n_bins + 1)
+        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
+
+    def encode(self, x, dims=None):
+        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default: all)."""
+        x = np.asarray(x, np.float64)
+        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1 for i, d in enumerate(dims)], -1)
+        return np.clip(bins, 0, self.n_bins - 1)
+
+    def decode(self, bins, dims=None):
+        bins = np.asarray(bins)
+        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
+
+    def state_dict(self):
+        return {"edges": torch.from_numpy(self.edges)}
+
+    @classmethod
+    def from_state_dict(cls, state):
+        self = cls.__new__(cls)
+        self.edges = state["edges"].numpy()
+        self.n_bins = self.edges.shape[1] - 1
+        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])
+        return self
+
+
+def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
+    """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D).
+
+    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's hindsight goal,
+    the agent's final position of the episode, is returned beside it."""
+    episodes, goals = [], []
+    for ep in envs.split_episodes(data):
+        rewards = ep["rewards"].astype(np.float64) + termination_penalty * ep["terminals"]
+        obs, actions = ep["observations"].astype(np.float64), ep["actions"].astype(np.float64)
+        if goal_dims is not None:
+            keep = [d for d in range(obs.shape[1]) if d not in goal_dims]
+            goals.append(ep["next_observations"][-1][keep].astype(np.float64))
+            obs = obs[:, keep]
+        actions = actions.reshape(len(obs), -1)
+        episodes.append(np.concatenate([obs, actions, rewards[:, None],
+                                        returns_to_go(rewards, gamma)[:, None]], 1))
+    return episodes, goals
+
+
+def token_weights(obs_dim, act_dim, action_weight):
+    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1, value 1."""
+    return np.array([1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0], np.float32)
+
+
+def token_ids(bins, start, D, n_bins):
+    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) * n_bins."""
+    positions = torch.arange(start, start + bins.shape[-1], device=bins.device)
+    return bins + (positions % D) * n_bins
+
+
+class Windows:
+    """Training windows of `length` transitions, starting at every step of every episode; padded past the end."""
+
+    def __init__(self, episodes, discretizer, length, goals=None):
+        self.length, self.D, self.n_bins = length, episodes[0].shape[1], discretizer.n_bins
+        self.bins = [discretizer.encode(ep) for ep in episodes]  # list of (T_e, D)
+        self.goals = None if not goals else [discretizer.encode(g, dims=range(len(g))) for g in goals]
+        self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
+
+    def sample(self, batch_size, rng):
+        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal reaching)."""
+        bins = np.zeros((batch_size, self.length, self.D), np.int64)
+        mask = np.zeros((batch_size, self.length, self.D), np.float32)
+        goals = []
+        for i, j in enumerate(rng.integers(len(self.index), size=batch_size)):
+            e, t = self.index[j]
+            piece = self.bins[e][t:t + self.length]
+            bins[i, :len(piece)], mask[i, :len(piece)] = piece, 1.0
+            if self.goals is not None:
+                goals.append(self.goals[e])
+        out = [torch.from_numpy(bins.reshape(batch_size, -1)), torch.from_numpy(mask.reshape(batch_size, -1))]
+        return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
+
+
+# ------------------------------------------------- the GPT ----------------------------------------------------
+class SelfAttention(nn.Module):
+    def __init__(self, n_embd, n_head, dropout):
+        super().__init__()
+        self.n_head, self.dropout = n_head, dropout
+        self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
+
+    def forward(self, x, allowed, past=None):
+        """x (B, L, C); allowed (L, S) bool, S = past keys + L; past: (k, v) each (B, nh, S - L, hs)."""
+        B, L, C = x.shape
+        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)  # (B, nh, S, hs)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, n_embd, n_head, dropout):
+        super().__init__()
+        self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
+        self.attn = SelfAttention(n_embd, n_head, dropout)
+        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(), nn.Linear(4 * n_embd, n_embd),
+                                 nn.Dropout(dropout))
+
+    def forward(self, x, allowed, past=None):
+        a, present = self.attn(self.ln_1(x), allowed, past)
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), present
+
+
+class GPT(nn.Module):
+    """Tokens of D-dimensional transitions in, for each position the bins of the *next* token out.
+
+    `forward(bins, start, cache)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory positions
+    start .. start+L-1, plus an optional cache of earlier keys and values, and returns logits (B, L, n_bins) and the
+    new cache. The cache may begin with a goal prefix (`encode_goal`) that every token attends to."""
+
+    def __init__(self, D, n_bins, block_size, n_layer, n_head, n_embd, dropout, goal_dim=0):
+        super().__init__()
+        self.D, self.n_bins, self.block_size = D, n_bins, block_size
+        self.tok = nn.Embedding(D * n_bins, n_embd)  # token id = bin + d * n_bins
+        self.pos = nn.Parameter(torch.zeros(block_size, n_embd))  # learned positions, zero init
+        if goal_dim:
+            self.goal_tok = nn.Embedding(goal_dim * n_bins, n_embd)
+            self.goal_pos = nn.Parameter(torch.zeros(goal_dim, n_embd))
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList([Block(n_embd, n_head, dropout) for _ in range(n_layer)])
+        self.ln_f = nn.LayerNorm(n_embd)
+        self.head = nn.Parameter(torch.randn(D, n_embd, n_bins) * 0.02)  # one head per position in the transition
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=0.02)
+            if isinstance(m, nn.Linear) and m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    def _run(self, x, key_pos, query_pos, cache):
+        """x (B, L, C) at query_pos; key_pos (S,) the positions of all keys (-1: goal prefix, always visible)."""
+        D = self.D
+        visible = (key_pos < 0) | (key_pos % D != D - 1)  # the reference hides every value token as a key
+        allowed = visible[None, :] & ((key_pos[None, :] <= query_pos[:, None]) | (key_pos[None, :] < 0))
+        x = self.drop(x)
+        layers = []
+        for i, block in enumerate(self.blocks):
+            x, present = block(x, allowed, None if cache is None else cache["kv"][i])
+            layers.append(present)
+        return x, {"kv": layers, "pos": key_pos}
+
+    def encode_goal(self, goal_bins):
+        """Start a cache with the goal's tokens (B, G) in front of the trajectory."""
+        G = goal_bins.shape[1]
+        ids = goal_bins + torch.arange(G, device=goal_bins.device) * self.n_bins
+        x = self.goal_tok(ids) + self.goal_pos
+        pos = torch.full((G,), -1, device=goal_bins.device)
+        return self._run(x, pos, pos, None)[1]
+
+    def forward(self, bins, start=0, cache=None):
+        B, L = bins.shape
+        if start + L > self.block_size:
+            raise ValueError(f"{start + L} tokens exceed the block size {self.block_size}")
+        query_pos = torch.arange(start, start + L, device=bins.device)
+        x = self.tok(token_ids(bins, start, self.D, self.n_bins)) + self.pos[start:start + L]
+        key_pos = query_pos if cache is None else torch.cat([cache["pos"], query_pos])
+        h, cache = self._run(x, key_pos, query_pos, cache)
+        h = self.ln_f(h)
+        heads = self.head[(query_pos + 1) % self.D]  # (L, C, n_bins): the head of the next token's dimension
+        return torch.einsum("blc,lcn->bln", h, heads), cache
+
+
+def reorder_cache(cache, index):
+    """Keep the beams `index` (a beam search step): select rows of every cached key and value."""
+    return {"kv": [(k[index], v[index]) for k, v in cache["kv"]], "pos": cache["pos"]}
+
+
+def tt_loss(logits, targets, mask, weights):
+    """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i.
+
+    logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L) is 0 on padding; weights (L,)."""
+    ce = F.cross_entropy(logits.transpose(1, 2), targets, reduction="none")  # (B, L)
+    return (ce * weights * mask).sum() / mask.sum().clamp(min=1)
+
+
+def filter_cdf(logits, threshold):
+    """Inverse top-p: drop the least likely bins that together hold less than `threshold` of the probability."""
+    probs = logits.softmax(-1)
+    sorted_probs, _ = probs.sort(-1)  # ascending
+    below = sorted_probs.cumsum(-1) < threshold
+    cut = (sorted_probs * below).max(-1, keepdim=True).values  # the largest probability still inside the cut
+    return logits.masked_fill((probs <= cut) & below.any(-1, keepdim=True), -1e9)
+
+
+@torch.no_grad()
+def beam_search(step, logits, cache, n_tokens, beam_width):
+    """Likelihood beam search: the `beam_width` most likely continuations of `n_tokens` tokens.
+
+    `step(tokens (B,), cache) -> (logits (B, n_bins), cache)` feeds one token per beam; `logits` (1, n_bins) is the
+    prediction for the first new token and `cache` holds the prefix for one beam. Returns tokens (beams, n_tokens)
+    sorted by log-likelihood, and those log-likelihoods."""
+    logp_sum = torch.zeros(1, device=logits.device)
+    seqs = torch.zeros(1, 0, dtype=torch.long, device=logits.device)
+    for i in range(n_tokens):
+        candidates = logp_sum[:, None] + logits.log_softmax(-1)  # (beams, n_bins)
+        logp_sum, flat = candidates.flatten().topk(min(beam_width, candidates.numel()))
+        parent, token = flat // candidates.shape[1], flat % candidates.shape[1]
+        seqs = torch.cat([seqs[parent], token[:, None]], 1)
+        if i < n_tokens - 1:
+            logits, cache = step(token, reorder_cache(cache, parent))
+    return seqs, logp_sum
+
+
+class Planner:
+    """Decodes plans from a trained GPT with a key-value cache; one instance per evaluation run."""
+
+    def __init__(self, model, disc, args, obs_dim, act_dim, device):
+        self.model, self.disc, self.args, self.device = model, disc, args, device
+        self.obs_dim, self.act_dim, self.D = obs_dim, act_dim, obs_dim + act_dim + 2
+        self.value_bin0 = int(disc.encode(np.zeros(1), dims=[self.D - 1])[0])  # placeholder for context values
+
+    def step(self, tokens, cache):
+        """Feed one new token per row; its position is the cache's last position + 1."""
+        logits, cache = self.model(tokens[:, None], start=int(cache["pos"].max()) + 1, cache=cache)
+        return logits[:, -1], cache
+
+    def prefix(self, context, obs, goal=None):
+        """Run the real context (earlier transitions as bins) and the current state; returns (logits, cache)."""
+        bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
+        x = torch.as_tensor(bins, device=self.device)[None]
+        cache = None if goal is None else self.model.encode_goal(
+            torch.as_tensor(self.disc.encode(goal, dims=range(len(goal))), device=self.device)[None])
+        logits, cache = self.model(x, start=0, cache=cache)
+        return logits[:, -1], cache
+
+    def context_entry(self, obs, action, reward):
+        """The bins of a real transition for the context (its value token is a placeholder the model never sees)."""
+        rv = self.disc.encode(np.array([reward]), dims=[self.D - 2])
+        return np.concatenate([self.disc.encode(obs, dims=range(self.obs_dim)),
+                               self.disc.encode(np.asarray(action, np.float64).reshape(-1),
+                                                dims=range(self.obs_dim, self.obs_dim + self.act_dim)),
+                               rv, [self.value_bin0]])
+
+    @torch.no_grad()
+    def imitate(self, context, obs, goal=None):
+        """Imitation / goal reaching: the most likely action tokens after the prefix."""
+        logits, cache = self.prefix(context, obs, goal)
+        seqs, _ = beam_search(self.step, logits, cache, self.act_dim, self.args.beam_width)
+        return seqs[0].cpu().numpy()
+
+    @torch.no_grad()
+    def plan(self, context, obs):
+        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best beam."""
+        a = self.args
+        logits, cache = self.prefix(context, obs)
+        W = a.beam_width
+        logits, cache = logits.expand(W, -1), reorder_cache(cache, torch.zeros(W, dtype=torch.long))
+        rewards = torch.zeros(W, a.horizon + 1, device=self.device)
+        discounts = a.gamma ** torch.arange(a.horizon + 1, device=self.device, dtype=torch.float32)
+        actions = torch.zeros(W, 0, dtype=torch.long, device=self.device)
+        centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32, device=self.device)  # r, V
+        for t in range(a.horizon):
+            index = torch.arange(len(logits), device=self.device).repeat(a.n_expand)  # expand every beam
+            logits, cache, rewards, actions = logits[index], reorder_cache(cache, index), rewards[index], actions[index]
+            for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
+                token = torch.multinomial(filter_cdf(logits, a.cdf_act).softmax(-1), 1)[:, 0]
+                actions = torch.cat([actions, token[:, None]], 1)
+                logits, cache = self.step(token, cache)
+            expected = []
+            for d in range(2):  # reward and value: expectations over their bins; feed the most likely bin
+                probs = logits.softmax(-1)
+                expected.append(probs @ centers[d])
+                logits, cache = self.step(probs.argmax(-1), cache)
+            rewards[:, t], rewards[:, t + 1] = expected
+            score = (rewards * discounts).sum(-1)  # sum_{k<=t} gamma^k r_k + gamma^(t+1) V_{t+1}
+            keep = score.topk(W).indices
+            logits, cache, rewards, actions = logits[keep], reorder_cache(cache, keep), rewards[keep], actions[keep]
+            if t < a.horizon - 1:
+                for _ in range(self.obs_dim):  # the next state, greedily
+                    logits, cache = self.step(logits.argmax(-1), cache)
+        best = (rewards * discounts).sum(-1).argmax()
+        return actions[best, :self.act_dim].cpu().numpy()
+
+
+# ------------------------------------------------- data, training, evaluation ---------------------------------
+def load_data(args):
+    """The D4RL dictionary for --dataset, and the env id to evaluate in."""
+    if args.dataset == "car_following":
+        return envs.car_following_dataset(args.dataset_steps, args.seed), "CarFollowing-v0"
+    if args.dataset == "car_following_idm":  # one careful driver (the best IDM headway) to imitate
+        return envs.car_following_dataset(args.dataset_steps, args.seed, headway=0.4), "CarFollowing-v0"
+    if args.dataset == "four_rooms":
+        return envs.four_rooms_dataset(args.dataset_steps, args.seed), "FourRooms-v0"
+    if args.dataset.startswith("minari:"):
+        return envs.load_minari(args.dataset[len("minari:"):]), args.env_id
+    return envs.load_dataset(args.dataset), args.env_id
+
+
+def make_optimizer(model, args):
+    """AdamW with weight decay on matrices only (linear weights and the output heads), as in minGPT."""
+    decay = [p for n, p in model.named_parameters() if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
+    decay.append(model.head)
+    rest = [p for p in model.parameters() if all(p is not q for q in decay)]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                              {"params": rest, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.95))
+
+
+def learning_rate(step, args):
+    """Linear warm-up, then cosine decay to 10% of the peak."""
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    progress = (step - args.warmup) / max(1, args.train_steps - args.warmup)
+    return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def batch_loss(model, bins, mask, goals, weights):
+    x, y, m = bins[:, :-1], bins[:, 1:], mask[:, 1:]  # teacher forcing: token i predicts token i + 1
+    cache = model.encode_goal(goals) if goals is not None else None
+    logits, _ = model(x, 0, cache)
+    w = weights[torch.arange(1, bins.shape[1], device=bins.device) % model.D]
+    return tt_loss(logits, y, m, w)
+
+
+def to_env_action(bins, disc, dims, space):
+    if hasattr(space, "n"):  # a discrete action: the bin's left edge is the integer itself
+        return int(np.clip(np.round(disc.edges[dims[0]][bins[0]]), 0, space.n - 1))
+    return np.clip(disc.decode(bins, dims=dims), space.low, space.high).astype(space.dtype)
+
+
+def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
+    """Returns per-episode returns and successes, and the number of env steps. CarFollowing-v0 follows the
+    planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are seeded 10_000 + i."""
+    env = envs.make_env(env_id)
+    space, dims = env.action_space, list(range(obs_dim, obs_dim + planner.act_dim))
+    returns, successes, n_steps = [], [], 0
+    for i in range(args.eval_episodes):
+        if env_id == "CarFollowing-v0":
+            obs, info = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
+        else:
+            obs, info = env.reset(seed=10_000 + i)
+        context, total, done = [], 0.0, False
+        while not done:
+            if goal_dims is not None:  # goal reaching: the goal leaves the state and becomes the prefix
+                state, goal = np.delete(obs, goal_dims), obs[list(goal_dims)]
+                bins = planner.imitate(context[-args.context:], state, goal)
+            else:
+                state = obs
+                bins = (planner.plan if args.task == "offline_rl" else planner.imitate)(context[-args.context:], obs)
+            action = to_env_action(bins, planner.disc, dims, space)
+            obs, reward, terminated, truncated, info = env.step(action)
+            context.append(planner.context_entry(state, action, reward))
+            total, done, n_steps = total + reward, terminated or truncated, n_steps + 1
+        returns.append(total)
+        successes.append(float(info.get("success", False)))
+    return returns, successes, n_steps
+
+
+def save_checkpoint(path, model, opt, disc, step, args, rng):
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "disc": disc.state_dict(), "step": step,
+             "args": dataclasses.asdict(args), "rng": {"numpy": rng.bit_generator.state,
+                                                        "torch": torch.get_rng_state(), "python": random.getstate()}}
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic
+
+
+def main(args):
+    validate(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    data, env_id = load_data(args)
+    goal_dims = (2, 3) if args.task == "goal" else None  # FourRooms: [agent_row, agent_col | goal_row, goal_col]
+    episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
+    obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
+    act_dim = episodes[0].shape[1] - obs_dim - 2
+    D, length = episodes[0].shape[1], args.context + args.horizon
+    if length * D > args.max_tokens:
+        raise ValueError(f"--context + --horizon = {length} transitions of {D} tokens exceed --max-tokens "
+                         f"{args.max_tokens}")
+    joined = np.concatenate(episodes + ([np.concatenate([np.stack(goals), np.zeros((len(goals), D - 2))], 1)]
+                                        if goals else []))
+    disc = Discretizer(joined, args.n_bins, args.strategy)  # goal cells share the state dims' bins
+    windows = Windows(episodes, disc, length, goals)
+    model = GPT(D, args.n_bins, length * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
+                goal_dim=len(goal_dims) if goal_dims else 0).to(device)
+    opt = make_optimizer(model, args)
+    weights = torch.as_tensor(token_weights(obs_dim, act_dim, args.action_weight), device=device)
+    step = 0
+    if args.resume:
+        state = torch.load(args.resume, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        disc, step = Discretizer.from_state_dict(state["disc"]), state["step"]
+        rng.bit_generator.state = state["rng"]["numpy"]
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
+        windows = Windows(episodes, disc, length, goals)
+
+    run_dir = args.run_dir or f"runs/trajectory_transformer__{args.dataset.replace('/', '_')}__{args.seed}__" \
+                              f"{int(time.time())}"
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(run_dir)
+    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    log = csv.DictWriter(csv_file, ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"])
+    if csv_file.tell() == 0:
+        log.writeheader()
+    print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
+          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
+
+    model.train()
+    start, step0, losses = time.time(), step, []
+    for step in range(step0 + 1, args.train_steps + 1):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(step - 1, args)
+        bins, mask, goal_bins = (t if t is None else t.to(device) for t in windows.sample(args.batch_size, rng))
+        loss = batch_loss(model, bins, mask, goal_bins, weights)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(loss.item())
+        if step % args.log_every == 0 or step == args.train_steps:
+            tps = (step - step0) * args.batch_size * length * D / (time.time() - start)
+            row = {"step": step, "loss": round(float(np.mean(losses)), 5), "lr": group["lr"],
+                   "tokens_per_s": round(tps)}
+            log.writerow(row)
+            csv_file.flush()
+            writer.add_scalar("losses/train", row["loss"], step)
+            print(f"step {step} | loss {row['loss']:.4f} | lr {row['lr']:.2e} | {tps:.0f} tokens/s", flush=True)
+            losses = []
+        if step % args.checkpoint_every == 0 or step == args.train_steps:
+            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, disc, step, args, rng)
+
+    last_loss = float(np.mean(losses)) if losses else row["loss"] if step > step0 else float("nan")
+    result = {"run_dir": run_dir, "step": max(step, step0), "loss": last_loss}
+    if env_id:
+        model.eval()
+        planner = Planner(model, disc, args, obs_dim, act_dim, device)
+        t0 = time.time()
+        returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
+        result.update(eval_return=float(np.mean(returns)), eval_success=float(np.mean(successes)),
+                      eval_seconds=time.time() - t0, eval_episodes=len(returns), eval_steps=n_steps)
+        log.writerow({"step": step, "eval_return": result["eval_return"], "eval_success": result["eval_success"]})
+        writer.add_scalar("charts/eval_return", result["eval_return"], step)
+        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f} | "
+              f"success {result['eval_success']:.2f}", flush=True)
+    writer.close()
+    csv_file.close()
+    return result
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Args):
+        kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default)
+    args = Args(**vars(parser.parse_args(argv)))
+    try:
+        validate(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+if __name__ == "__main__":
+    main(parse_args())
