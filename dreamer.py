@@ -30,6 +30,8 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
  - Small networks by default (GRU 128, MLPs 2 x 128, 16 x 16 categorical latents, CNN depth 16 on 16x16 images,
    windows of 16 x 32) instead of 600-1024 units, 32 x 32 latents, 64x64 images and 16 x 50 windows; the paper's
    sizes are flags away (`--deter 600 --hidden 400 --stoch 32 --classes 32 --seq-len 50`).
+ - The image decoder starts from a linear layer onto a half-resolution grid (one transposed conv, one conv)
+   instead of transposed convs from a 1x1 map, which were slow to place the 2x2-pixel sprites of 16x16 frames.
  - A plain GRUCell (no layer norm inside the cell); Adam(W) with the reference's eps, clip and decay, larger rates.
  - Windows may cross episode boundaries (reset at is_first) instead of being cut inside single episodes.
  - The tanh-Gaussian's entropy is estimated from the sampled action (-log pi(a|s)), as the reference does by sampling.
@@ -167,8 +169,8 @@ class Encoder(nn.Module):
 
 class Decoder(nn.Module):
     """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
-    (in [-0.5, 0.5] units); vectors: an MLP. (A deep stack of transposed convs from a 1x1 or 2x2 map learns
-    the small sprites of 16x16 images far more slowly: placing an object from a code is hard for convolutions.)"""
+    (in [-0.5, 0.5] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of
+    transposed convolutions; the linear layer puts features on the grid directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
