@@ -200,7 +200,7 @@ class Windows:
     """Training windows of `length` transitions, starting at every step of every episode; padded past the end."""
 
     def __init__(self, episodes, discretizer, length, goals=None):
-        self.length, self.D, self.n_bins = length, episodes[0].shape[1], discretizer.n_bins
+        self.length, self.D = length, episodes[0].shape[1]
         self.bins = [discretizer.encode(ep) for ep in episodes]  # list of (T_e, D)
         self.goals = None if not goals else [discretizer.encode(g, dims=range(len(g))) for g in goals]
         self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]

@@ -272,6 +272,10 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
         counters = dreamer.load_checkpoint(str(run / "checkpoint.pt"), agent, replay, np.random.default_rng())
         agents.append(agent)
     assert counters["step"] == 240 and replay.size > 240
+    torch.manual_seed(args.seed)
+    fresh = dreamer.Dreamer(env.observation_space.shape, 4, True, args)  # what main started from
+    assert any(not torch.equal(a, b) for a, b in zip(fresh.wm.parameters(), agents[0].wm.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(fresh.actor.parameters(), agents[0].actor.parameters()))
     obs = torch.as_tensor(env.reset(seed=3)[0])[None]
     actions = []
     for agent in agents:

@@ -165,13 +165,14 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     args = _tiny_args(tmp_path, task="offline_rl", eval_episodes=1)
     tt.main(args)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    torch.manual_seed(args.seed)
+    fresh = tt.GPT(7, 16, 28, **TINY)  # what main started from
     model = tt.GPT(7, 16, 28, **TINY)
     model.load_state_dict(state["model"])
-    again = tt.GPT(7, 16, 28, **TINY)
-    again.load_state_dict(state["model"])
     bins = torch.randint(0, 16, (2, 27))
-    torch.testing.assert_close(model.eval()(bins)[0], again.eval()(bins)[0])
-    assert state["step"] == 40
+    assert not torch.allclose(model.eval()(bins)[0], fresh.eval()(bins)[0])  # the trained weights were saved
+    disc = tt.Discretizer.from_state_dict(state["disc"])
+    assert disc.edges.shape == (7, 17) and state["step"] == 40
     resumed = tt.main(_tiny_args(tmp_path, train_steps=60, resume=str(tmp_path / "run" / "checkpoint.pt")))
     assert resumed["step"] == 60
 
