@@ -1,0 +1,604 @@
+"""SPLT Transformer: separated policy and world latents, and robust max-min planning over every latent pair.
+
+Paper: "Addressing Optimism Bias in Sequence Modeling for Reinforcement Learning", Adam Villaflor, Zhe Huang,
+Swapnil Pande, John Dolan, Jeff Schneider, ICML 2022 (PMLR 162). Reference implementation checked against:
+avillaflor/SPLT-transformer (`src/splt_models/splt_transformer.py`, `src/models/bundled_transformer.py`,
+`src/search/ma_trajectory_core.py`, `src/envs/toy_car/toy_car.py`).
+
+Implementation details:
+ 1. A window is K transitions (default 10) read as 2K tokens `s_0, a_0, s_1, a_1, ...`; states and actions are
+    z-scored with dataset statistics and embedded by one linear layer each, then LayerNorm, plus learned
+    positions. Rewards and returns are never inputs.
+ 2. Four transformers of one class (pre-LN, nanoGPT blocks): a world encoder and a policy encoder that see the
+    whole window (no causal mask), a world decoder and a policy decoder that are causal.
+ 3. Latents are bits. Each encoder averages its outputs over the window's tokens and maps them to `n_bits`
+    logits; p = sigmoid(logits), z ~ Bernoulli(p) with a straight-through gradient z = z_hard + (p - sg(p)).
+    Each bit selects one of two learned vectors; their mean goes through Linear + LayerNorm and is added to every
+    token of its decoder (world bits to the world decoder, policy bits to the policy decoder).
+ 4. Policy decoder: from the token of s_t, the action a_t (the mean of a unit-variance Gaussian in z-scored
+    units). World decoder: from the token of a_t, the next state as a residual s_{t+1} - s_t, the reward r_t and
+    the return-to-go V_t = sum_{k>t} gamma^(k-t-1) r_k (gamma 0.99), each z-scored.
+ 5. Loss: sum over dims of squared z-scored errors (the unit-variance Gaussian NLL up to constants), action term
+    weighted 5, averaged over the valid steps of the window, plus beta * KL(Bernoulli(p) || Bernoulli(1/2)) summed
+    over bits, for both latents. AdamW lr 1e-4 (0.9, 0.95), weight decay 0.1 on matrices only, clip 1.0.
+ 6. Planning: `all_latent_codes` enumerates every policy code i and world code j; all 2^(n_pi + n_w) pairs are
+    rolled out together as one batch for `horizon` steps from the last `context` real transitions, alternating
+    the policy decoder (action means) and the world decoder (next-state means), latents fixed over the rollout.
+    Score = sum_{t<h} gamma^t r_t + gamma^h V_{h-1}; `robust_choice` takes argmax_i min_j score[i, j]
+    (`--aggregate max|mean` for the optimistic and averaging alternatives); the first action is executed and the
+    plan redone every environment step.
+
+Deviations: both decoders keep a key-value cache during planning, so every planned token costs one position
+(the reference recomputes the whole window for every step and crops it to the last `context` transitions as the
+plan grows; here the context stays put and the window is `context + horizon` <= K transitions, the length trained
+on). The KL is computed in nats from the logits with log-sigmoids, which is finite for any logit (the reference
+computes it in bits from p and can take log 0). Encoder averages and the loss skip padding past an episode's end.
+Default sizes are smaller than the paper's (2 layers of 64-d instead of 4 of 128-d, batch 64 instead of 256)
+so that training takes minutes on a laptop CPU; `--n-layer 4 --n-embd 128 --n-head 8 --batch-size 256` is the
+paper's size.
+"""
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import envs
+
+
+@dataclass
+class Args:
+    dataset: str = "car_following"  # car_following | PATH.npz (D4RL keys) | minari:ID
+    env_id: str = ""  # env to evaluate in (default: CarFollowing-v0 for the built-in dataset)
+    dataset_steps: int = 100_000  # transitions generated for the built-in dataset
+    seed: int = 0  # seeds random, numpy, torch, the dataset and the env
+    device: str = "auto"  # auto | cpu | cuda
+    n_world: int = 2  # world latent bits (car following: 2)
+    n_policy: int = 3  # policy latent bits (car following: 3)
+    beta: float = 1e-3  # weight of each latent's KL to the uniform prior
+    window: int = 10  # transitions per training window (K)
+    n_layer: int = 2  # blocks per transformer
+    n_head: int = 4  # attention heads
+    n_embd: int = 64  # embedding width
+    dropout: float = 0.1  # dropout in attention and MLPs
+    batch_size: int = 64  # windows per update
+    train_steps: int = 5_000  # updates (the offline equivalent of --total-steps)
+    lr: float = 3e-4  # peak learning rate
+    warmup: int = 200  # linear warm-up updates, then cosine decay to 10%
+    weight_decay: float = 0.1  # on matrices only
+    action_weight: float = 5.0  # loss weight of the action term
+    gamma: float = 0.99  # discount of the return-to-go and the planner's score
+    horizon: int = 5  # planned steps
+    context: int = 5  # real transitions kept as context
+    aggregate: str = "min"  # over world codes: min (SPLT) | max (optimistic) | mean
+    eval_episodes: int = 100  # evaluation episodes (CarFollowing-v0: the planners' protocol)
+    log_every: int = 250  # updates between log lines
+    checkpoint_every: int = 1_000  # updates between checkpoints
+    resume: str = ""  # checkpoint to continue training from
+    run_dir: str = ""  # output folder (default runs/splt__{dataset}__{seed}__{time})
+    threads: int = 0  # torch CPU threads (0: torch's default)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd", "batch_size",
+                 "train_steps", "horizon", "context", "eval_episodes", "log_every", "checkpoint_every"]:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.n_world + args.n_policy > 10:
+        raise ValueError(f"--n-world + --n-policy = {args.n_world + args.n_policy} bits would plan with "
+                         f"{2 ** (args.n_world + args.n_policy)} candidates; use at most 10 bits")
+    if args.context + args.horizon > args.window:
+        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in --window "
+                         f"({args.window}) transitions, the length the decoders are trained on")
+    if args.n_embd % args.n_head:
+        raise ValueError(f"--n-embd ({args.n_embd}) must be divisible by --n-head ({args.n_head})")
+    if not 0 <= args.gamma <= 1 or not 0 <= args.dropout < 1:
+        raise ValueError("--gamma must be in [0, 1] and --dropout in [0, 1)")
+    if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0 or args.beta < 0 or args.action_weight < 0:
+        raise ValueError("--lr must be positive; --warmup, --weight-decay, --beta, --action-weight non-negative")
+    for name, allowed in {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}.items():
+        if getattr(args, name) not in allowed:
+            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    if args.dataset != "car_following" and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
+        raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
+    if args.resume and not os.path.isfile(args.resume):
+        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+
+
+# ------------------------------------------------- latent maths -----------------------------------------------
+def all_latent_codes(n_bits):
+    """Every binary code of `n_bits` bits, (2^n_bits, n_bits) float, in counting order: row k is k written in
+    binary with the first column the most significant bit (000, 001, 010, ...)."""
+    k = torch.arange(2 ** n_bits)
+    return ((k[:, None] >> torch.arange(n_bits - 1, -1, -1)) & 1).float()
+
+
+def bernoulli_kl(logits):
+    """KL(Bernoulli(p) || Bernoulli(1/2)) per bit, in nats, with p = sigmoid(logits):
+    p log p + (1 - p) log(1 - p) + log 2. Uses log p = logsigmoid(l), log(1 - p) = logsigmoid(-l), so it is
+    finite for every logit: 0 at p = 1/2, log 2 as p -> 0 or 1. Its gradient is d/dl = l p (1 - p)."""
+    p = torch.sigmoid(logits)
+    return p * F.logsigmoid(logits) + (1 - p) * F.logsigmoid(-logits) + math.log(2.0)
+
+
+def straight_through_bits(logits):
+    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of p."""
+    p = torch.sigmoid(logits)
+    return torch.bernoulli(p.detach()) + (p - p.detach())
+
+
+def robust_choice(returns, aggregate="min"):
+    """returns[i, j]: score of policy code i under world code j. SPLT picks argmax_i min_j returns[i, j]: the
+    policy whose worst world is best. `max` is the optimistic choice (argmax_i max_j), `mean` averages worlds."""
+    per_policy = {"min": lambda r: r.min(1).values, "max": lambda r: r.max(1).values,
+                  "mean": lambda r: r.mean(1)}[aggregate](returns)
+    return int(per_policy.argmax())
+
+
+def returns_to_go(rewards, gamma):
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an episode)."""
+    values, running = np.zeros(len(rewards), np.float64), 0.0
+    for t in reversed(range(len(rewards))):
+        values[t] = running
+        running = rewards[t] + gamma * running
+    return values.astype(np.float32)
+
+
+# ------------------------------------------------- networks ---------------------------------------------------
+class SelfAttention(nn.Module):
+    def __init__(self, n_embd, n_head, dropout):
+        super().__init__()
+        self.n_head, self.dropout = n_head, dropout
+        self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
+
+    def forward(self, x, allowed, past=None):
+        """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = past keys + L; past (k, v) (B, nh, S-L, hs)."""
+        B, L, C = x.shape
+        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, n_embd, n_head, dropout):
+        super().__init__()
+        self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
+        self.attn = SelfAttention(n_embd, n_head, dropout)
+        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(), nn.Linear(4 * n_embd, n_embd),
+                                 nn.Dropout(dropout))
+
+    def forward(self, x, allowed, past=None):
+        a, present = self.attn(self.ln_1(x), allowed, past)
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), present
+
+
+class Transformer(nn.Module):
+    """Embedded tokens (B, L, C) at positions start.. start+L-1 -> outputs (B, L, C). Causal: token t sees tokens
+    <= t (and a cache of earlier keys/values); non-causal: every valid token sees every valid token."""
+
+    def __init__(self, obs_dim, act_dim, n_tokens, n_layer, n_head, n_embd, dropout, causal):
+        super().__init__()
+        self.causal = causal
+        self.obs_embed, self.act_embed = nn.Linear(obs_dim, n_embd), nn.Linear(act_dim, n_embd)
+        self.embed_ln = nn.LayerNorm(n_embd)
+        self.pos = nn.Parameter(torch.zeros(n_tokens, n_embd))  # learned positions, zero init
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList([Block(n_embd, n_head, dropout) for _ in range(n_layer)])
+        self.ln_f = nn.LayerNorm(n_embd)
+
+    def embed(self, obs=None, act=None):
+        """z-scored states (B, T, N) and actions (B, T, M) -> interleaved tokens (B, 2T, C): s_0, a_0, s_1, ...
+        With only one of the two, the tokens of that kind alone (used when planning appends one token)."""
+        parts = [self.obs_embed(obs) if obs is not None else None, self.act_embed(act) if act is not None else None]
+        parts = [p for p in parts if p is not None]
+        x = torch.stack(parts, 2).flatten(1, 2) if len(parts) == 2 else parts[0]
+        return self.embed_ln(x)
+
+    def forward(self, x, start=0, offset=None, cache=None, valid=None):
+        """x (B, L, C) embedded tokens; offset (B, 1, C) a latent embedding added to every token; valid (B, L)
+        bool marks real tokens (the non-causal encoders ignore padding). Returns (outputs, cache)."""
+        B, L, _ = x.shape
+        x = x + self.pos[start:start + L] + (0 if offset is None else offset)
+        S = start + L
+        if self.causal:
+            allowed = torch.arange(S, device=x.device)[None, :] <= torch.arange(start, S, device=x.device)[:, None]
+        else:
+            allowed = valid[:, None, None, :] if valid is not None else None
+        x, layers = self.drop(x), []
+        for i, block in enumerate(self.blocks):
+            x, present = block(x, allowed, None if cache is None else cache[i])
+            layers.append(present)
+        return self.ln_f(x), layers
+
+
+class SPLT(nn.Module):
+    """World and policy VAEs over trajectory windows. Normalization statistics live in buffers (`stats`)."""
+
+    def __init__(self, obs_dim, act_dim, stats, args):
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        for name, value in stats.items():  # obs/act/diff/reward/value: mean and std
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+        size = dict(n_tokens=2 * args.window, n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd,
+                    dropout=args.dropout)
+        self.world_enc = Transformer(obs_dim, act_dim, causal=False, **size)
+        self.policy_enc = Transformer(obs_dim, act_dim, causal=False, **size)
+        self.world_dec = Transformer(obs_dim, act_dim, causal=True, **size)
+        self.policy_dec = Transformer(obs_dim, act_dim, causal=True, **size)
+        C = args.n_embd
+        self.world_logits, self.policy_logits = nn.Linear(C, args.n_world), nn.Linear(C, args.n_policy)
+        self.world_bits = nn.Parameter(torch.randn(2, args.n_world, C) * 0.02)  # [value 0 | value 1] per bit
+        self.policy_bits = nn.Parameter(torch.randn(2, args.n_policy, C) * 0.02)
+        self.world_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
+        self.policy_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
+        self.action_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, act_dim))  # from s_t tokens
+        self.world_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, obs_dim + 2))  # from a_t: ds, r, V
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+
+    def normalize(self, obs, act):
+        return (obs - self.obs_mean) / self.obs_std, (act - self.act_mean) / self.act_std
+
+    def encode(self, obs_n, act_n, valid):
+        """Window (B, T, .) z-scored, valid (B, T) bool -> world and policy logits (B, n_w), (B, n_pi)."""
+        tok_valid = valid.repeat_interleave(2, 1)  # (B, 2T)
+        out = []
+        for enc, head in ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits)):
+            h, _ = enc(enc.embed(obs_n, act_n), valid=tok_valid)
+            w = tok_valid.float()[..., None]
+            out.append(head((h * w).sum(1) / w.sum(1).clamp(min=1)))  # mean over the valid tokens
+        return out
+
+    def latent_offset(self, z, which):
+        """Bits z (B, n) -> (B, 1, C): bit k picks bits[1, k] if z_k = 1 else bits[0, k]; mean; Linear + LN."""
+        bits, combine = (self.world_bits, self.world_combine) if which == "world" else \
+            (self.policy_bits, self.policy_combine)
+        chosen = z[..., None] * bits[1] + (1 - z[..., None]) * bits[0]  # (B, n, C)
+        return combine(chosen.mean(1))[:, None]
+
+    def world_out(self, h):
+        """World decoder outputs at a_t tokens -> (z-scored next-state residual, z-scored r, z-scored V)."""
+        y = self.world_head(h)
+        return y[..., :self.obs_dim], y[..., self.obs_dim], y[..., self.obs_dim + 1]
+
+    def forward(self, obs_n, act_n, valid):
+        """Teacher-forced pass over windows: latents from the encoders, predictions from the decoders."""
+        world_logits, policy_logits = self.encode(obs_n, act_n, valid)
+        z_w, z_pi = straight_through_bits(world_logits), straight_through_bits(policy_logits)
+        hp, _ = self.policy_dec(self.policy_dec.embed(obs_n, act_n), offset=self.latent_offset(z_pi, "policy"))
+        hw, _ = self.world_dec(self.world_dec.embed(obs_n, act_n), offset=self.latent_offset(z_w, "world"))
+        action = self.action_head(hp[:, 0::2])  # from every s_t token: a_t
+        diff, reward, value = self.world_out(hw[:, 1::2])  # from every a_t token: s_{t+1} - s_t, r_t, V_t
+        return {"action": action, "diff": diff, "reward": reward, "value": value,
+                "world_logits": world_logits, "policy_logits": policy_logits}
+
+
+def splt_loss(out, targets, valid, action_weight, beta):
+    """sum_d ((pred - target) / std)^2 per term (all already z-scored), averaged over valid steps; action term
+    weighted; plus beta * sum_bits KL(Bern(p) || Bern(1/2)) averaged over the batch, for world and policy bits.
+    Returns (total, dict of the pieces)."""
+    m = valid.float()
+    n = m.sum().clamp(min=1)
+
+    def sq(pred, target):  # (B, T[, d]) -> scalar mean over valid steps of the summed squared error
+        err = (pred - target) ** 2
+        return ((err.sum(-1) if err.dim() == 3 else err) * m).sum() / n
+
+    pieces = {"action": sq(out["action"], targets["action"]), "state": sq(out["diff"], targets["diff"]),
+              "reward": sq(out["reward"], targets["reward"]), "value": sq(out["value"], targets["value"]),
+              "kl_world": bernoulli_kl(out["world_logits"]).sum(-1).mean(),
+              "kl_policy": bernoulli_kl(out["policy_logits"]).sum(-1).mean()}
+    total = action_weight * pieces["action"] + pieces["state"] + pieces["reward"] + pieces["value"] + \
+        beta * (pieces["kl_world"] + pieces["kl_policy"])
+    return total, pieces
+
+
+# ------------------------------------------------- data -------------------------------------------------------
+def load_data(args):
+    """The D4RL dictionary for --dataset, and the env id to evaluate in."""
+    if args.dataset == "car_following":
+        return envs.car_following_dataset(args.dataset_steps, args.seed), args.env_id or "CarFollowing-v0"
+    if args.dataset.startswith("minari:"):
+        return envs.load_minari(args.dataset[len("minari:"):]), args.env_id
+    return envs.load_dataset(args.dataset), args.env_id
+
+
+def dataset_stats(episodes):
+    """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards, returns."""
+    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in ("obs", "act", "diff", "reward", "value")}
+    stats = {}
+    for k, v in cat.items():
+        stats[k + "_mean"], stats[k + "_std"] = v.mean(0), v.std(0) + 1e-6
+    return stats
+
+
+class Windows:
+    """Training windows of K transitions starting at every step of every episode; padded past its end."""
+
+    def __init__(self, data, gamma, K):
+        self.K, self.episodes = K, []
+        for ep in envs.split_episodes(data):
+            obs = ep["observations"].astype(np.float32).reshape(len(ep["rewards"]), -1)
+            act = ep["actions"].astype(np.float32).reshape(len(obs), -1)
+            nxt = ep["next_observations"].astype(np.float32).reshape(len(obs), -1)
+            r = ep["rewards"].astype(np.float32)
+            self.episodes.append({"obs": obs, "act": act, "diff": nxt - obs, "reward": r,
+                                  "value": returns_to_go(r, gamma)})
+        self.index = [(e, t) for e, ep in enumerate(self.episodes) for t in range(len(ep["reward"]))]
+
+    def sample(self, batch_size, rng):
+        """Dict of float tensors (B, K, .) for obs/act/diff and (B, K) for reward/value, plus valid (B, K)."""
+        first = self.episodes[0]
+        out = {k: np.zeros((batch_size, self.K) + first[k].shape[1:], np.float32) for k in first}
+        valid = np.zeros((batch_size, self.K), bool)
+        for i, j in enumerate(rng.integers(len(self.index), size=batch_size)):
+            e, t = self.index[j]
+            n = min(self.K, len(self.episodes[e]["reward"]) - t)
+            for k, v in self.episodes[e].items():
+                out[k][i, :n] = v[t:t + n]
+            valid[i, :n] = True
+        return {k: torch.from_numpy(v) for k, v in out.items()}, torch.from_numpy(valid)
+
+
+def batch_loss(model, batch, valid, args):
+    obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    targets = {"action": act_n, "diff": (batch["diff"] - model.diff_mean) / model.diff_std,
+               "reward": (batch["reward"] - model.reward_mean) / model.reward_std,
+               "value": (batch["value"] - model.value_mean) / model.value_std}
+    return splt_loss(model(obs_n, act_n, valid), targets, valid, args.action_weight, args.beta)
+
+
+def make_optimizer(model, args):
+    """AdamW with weight decay on the matrices of linear layers only (minGPT's rule)."""
+    decay = [m.weight for m in model.modules() if isinstance(m, nn.Linear)]
+    rest = [p for p in model.parameters() if all(p is not q for q in decay)]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                              {"params": rest, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.95))
+
+
+def learning_rate(step, args):
+    """Linear warm-up, then cosine decay to 10% of the peak."""
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    progress = (step - args.warmup) / max(1, args.train_steps - args.warmup)
+    return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+# ------------------------------------------------- planning ---------------------------------------------------
+class Planner:
+    """The robust planner as a policy: `reset()` before an episode, `planner(obs) -> action` every step.
+    After each call, `last_scores` (2^n_pi, 2^n_w) holds the candidates' scores and `last_plan` their rollouts."""
+
+    def __init__(self, model, args, action_space=None, device="cpu"):
+        self.model, self.args, self.space, self.device = model, args, action_space, device
+        self.policy_codes, self.world_codes = all_latent_codes(args.n_policy), all_latent_codes(args.n_world)
+        P, W = len(self.policy_codes), len(self.world_codes)
+        # Candidate row r = i * W + j pairs policy code i with world code j.
+        self.z_pi = self.policy_codes.repeat_interleave(W, 0).to(device)
+        self.z_w = self.world_codes.repeat(P, 1).to(device)
+        self.history = []
+
+    def reset(self):
+        self.history = []
+
+    @torch.no_grad()
+    def rollout(self, obs_hist, act_hist, obs):
+        """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h, M), states
+        (R, h + 1, N) of every candidate R = P * W. Each decoder keeps a key-value cache: one token per call."""
+        m, a = self.model, self.args
+        R = len(self.z_pi)
+        off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
+        obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
+        prefix = lambda dec: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]), dec.embed(obs_n[None, -1:])], 1)
+        hp, cache_p = m.policy_dec(prefix(m.policy_dec).expand(R, -1, -1), 0, off_pi)  # s_0, a_0, ..., s_c
+        start_w, pending_w = 0, prefix(m.world_dec).expand(R, -1, -1)  # the world decoder runs with a_c
+        cache_w, pos = None, hp.shape[1]
+        state = obs_n[-1].expand(R, -1)
+        rewards = torch.zeros(R, a.horizon + 1, device=self.device)
+        actions, states = [], [state]
+        for t in range(a.horizon):
+            action = m.action_head(hp[:, -1])  # (R, M) z-scored a_t
+            tok_a = m.world_dec.embed(act=action[:, None])
+            hw, cache_w = m.world_dec(torch.cat([pending_w, tok_a], 1), start_w, off_w, cache_w)
+            diff, r, v = m.world_out(hw[:, -1])
+            rewards[:, t] = r * m.reward_std + m.reward_mean
+            rewards[:, t + 1] = v * m.value_std + m.value_mean  # gamma^(t+1) V_t closes the score at step t
+            nxt = state * m.obs_std + m.obs_mean + diff * m.diff_std + m.diff_mean  # s_{t+1} = s_t + ds
+            state = (nxt - m.obs_mean) / m.obs_std
+            actions.append(action)
+            states.append(state)
+            if t < a.horizon - 1:
+                new_p = torch.cat([m.policy_dec.embed(act=action[:, None]), m.policy_dec.embed(state[:, None])], 1)
+                hp, cache_p = m.policy_dec(new_p, pos, off_pi, cache_p)
+                start_w, pending_w, pos = pos + 1, m.world_dec.embed(state[:, None]), pos + 2
+        discounts = a.gamma ** torch.arange(a.horizon + 1, device=self.device, dtype=torch.float32)
+        scores = (rewards * discounts).sum(-1).view(len(self.policy_codes), len(self.world_codes))
+        actions = torch.stack(actions, 1) * m.act_std + m.act_mean
+        states = torch.stack(states, 1) * m.obs_std + m.obs_mean
+        return scores, actions, states
+
+    @torch.no_grad()
+    def __call__(self, obs):
+        a = self.args
+        hist = self.history[-a.context:]
+        obs_t = torch.as_tensor(np.asarray(obs, np.float32).reshape(-1), device=self.device)
+        obs_hist = torch.stack([h[0] for h in hist]) if hist else obs_t.new_zeros(0, self.model.obs_dim)
+        act_hist = torch.stack([h[1] for h in hist]) if hist else obs_t.new_zeros(0, self.model.act_dim)
+        scores, actions, states = self.rollout(obs_hist, act_hist, obs_t)
+        i = robust_choice(scores, a.aggregate)
+        j = int(scores[i].argmin()) if a.aggregate in ("min", "mean") else int(scores[i].argmax())
+        self.last_scores, self.last_plan = scores, (actions, states, i * len(self.world_codes) + j)
+        action = actions[i * len(self.world_codes) + j, 0]  # the world code only picks which plan is shown
+        if self.space is not None:
+            action = action.clamp(torch.as_tensor(self.space.low, device=self.device),
+                                  torch.as_tensor(self.space.high, device=self.device))
+        self.history.append((obs_t, action))
+        return action.cpu().numpy().astype(np.float32)
+
+
+def evaluate(planner, env_id, episodes):
+    """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the planners'
+    protocol (episode i seeded with i, the lead stops iff i is even); other envs are seeded 10_000 + i."""
+    steps = [0]
+
+    def policy(obs):
+        steps[0] += 1
+        return planner(obs)
+
+    policy.reset = planner.reset
+    if env_id == "CarFollowing-v0":
+        returns, crashed = envs.car_following_protocol(policy, episodes)
+        return returns, crashed, steps[0]
+    env, returns, crashed = envs.make_env(env_id), [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=10_000 + i)
+        planner.reset()
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(policy(obs))
+            total, done = total + float(r), terminated or truncated
+        returns.append(total)
+        crashed.append(bool(terminated))
+    return returns, crashed, steps[0]
+
+
+# ------------------------------------------------- main -------------------------------------------------------
+def save_checkpoint(path, model, opt, step, args, rng):
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "args": dataclasses.asdict(args),
+             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic
+
+
+def load_model(path, device="cpu"):
+    """A trained model and its Args from a checkpoint (statistics included), in eval mode."""
+    state = torch.load(path, map_location=device, weights_only=True)
+    sd, args = state["model"], Args(**state["args"])
+    stats = {k: v for k, v in sd.items() if "." not in k}  # the normalization buffers
+    model = SPLT(len(sd["obs_mean"]), len(sd["act_mean"]), stats, args).to(device)
+    model.load_state_dict(sd)
+    return model.eval(), args
+
+
+def main(args):
+    validate(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    data, env_id = load_data(args)
+    windows = Windows(data, args.gamma, args.window)
+    obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
+    model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
+    opt = make_optimizer(model, args)
+    step = 0
+    if args.resume:
+        state = torch.load(args.resume, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        step = state["step"]
+        rng.bit_generator.state = state["rng"]["numpy"]
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
+
+    run_dir = args.run_dir or f"runs/splt__{args.dataset.replace('/', '_')}__{args.seed}__{int(time.time())}"
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(run_dir)
+    fields = ["step", "loss", "action", "state", "reward", "value", "kl_world", "kl_policy", "lr", "steps_per_s",
+              "eval_return", "eval_crash_rate"]
+    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    log = csv.DictWriter(csv_file, fields)
+    if csv_file.tell() == 0:
+        log.writeheader()
+    print(f"{len(windows.episodes)} episodes, {len(windows.index)} transitions; "
+          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
+
+    model.train()
+    start, step0, totals, row = time.time(), step, [], {}
+    for step in range(step0 + 1, args.train_steps + 1):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(step - 1, args)
+        batch, valid = windows.sample(args.batch_size, rng)
+        loss, pieces = batch_loss(model, {k: v.to(device) for k, v in batch.items()}, valid.to(device), args)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        totals.append([loss.item()] + [v.item() for v in pieces.values()])
+        if step % args.log_every == 0 or step == args.train_steps:
+            mean = np.mean(totals, 0)
+            row = {"step": step, "loss": round(float(mean[0]), 5), "lr": group["lr"],
+                   "steps_per_s": round((step - step0) / (time.time() - start), 2)}
+            row.update({k: round(float(v), 5) for k, v in zip(pieces, mean[1:])})
+            log.writerow(row)
+            csv_file.flush()
+            for k in ["loss", *pieces]:
+                writer.add_scalar(f"losses/{k}", row[k], step)
+            print(f"step {step} | loss {row['loss']:.4f} | action {row['action']:.3f} | state {row['state']:.3f} | "
+                  f"reward {row['reward']:.3f} | value {row['value']:.3f} | {row['steps_per_s']:.1f} steps/s",
+                  flush=True)
+            totals = []
+        if step % args.checkpoint_every == 0 or step == args.train_steps:
+            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, step, args, rng)
+
+    result = {"run_dir": run_dir, "step": max(step, step0), "loss": row.get("loss", float("nan")),
+              "steps_per_s": (step - step0) / (time.time() - start) if step > step0 else float("nan")}
+    if env_id:
+        model.eval()
+        planner = Planner(model, args, envs.make_env(env_id).action_space, device)
+        t0 = time.time()
+        returns, crashed, n_steps = evaluate(planner, env_id, args.eval_episodes)
+        result.update(eval_return=float(np.mean(returns)), eval_crash_rate=float(np.mean(crashed)),
+                      eval_seconds=time.time() - t0, eval_steps=n_steps, eval_episodes=len(returns))
+        log.writerow({"step": result["step"], "eval_return": result["eval_return"],
+                      "eval_crash_rate": result["eval_crash_rate"]})
+        writer.add_scalar("charts/eval_return", result["eval_return"], result["step"])
+        print(f"evaluation ({args.aggregate} over world codes) over {len(returns)} episodes: return "
+              f"{result['eval_return']:.2f} | crash rate {result['eval_crash_rate']:.2f} | "
+              f"{result['eval_seconds'] / max(n_steps, 1) * 1000:.1f} ms per step", flush=True)
+    writer.close()
+    csv_file.close()
+    return result
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Args):
+        kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default)
+    args = Args(**vars(parser.parse_args(argv)))
+    try:
+        validate(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+if __name__ == "__main__":
+    main(parse_args())

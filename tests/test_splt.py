@@ -1,0 +1,211 @@
+"""splt.py: latent enumeration, robust choice, Bernoulli KL and loss by hand; masks; cached planning; smoke runs."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import splt
+
+TINY = dict(n_layer=1, n_head=2, n_embd=16, dropout=0.0, window=6, context=3, horizon=3, n_world=2, n_policy=3)
+
+
+def _tiny_args(tmp_path, **kw):
+    base = dict(dataset_steps=600, train_steps=20, batch_size=8, log_every=10, checkpoint_every=10,
+                eval_episodes=2, run_dir=str(tmp_path / "run"), device="cpu", **TINY)
+    base.update(kw)
+    return splt.Args(**base)
+
+
+def _model(seed=0, **kw):
+    torch.manual_seed(seed)
+    windows = splt.Windows(envs.car_following_dataset(600, seed=0), 0.99, TINY["window"])
+    args = splt.Args(**{**TINY, **kw})
+    return splt.SPLT(4, 1, splt.dataset_stats(windows.episodes), args).eval(), windows, args
+
+
+def test_all_latent_codes_counts_in_binary():
+    codes = splt.all_latent_codes(3)
+    expected = [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]]
+    np.testing.assert_array_equal(codes.numpy(), expected)
+    assert len({tuple(r) for r in codes.tolist()}) == 8
+    assert splt.all_latent_codes(1).tolist() == [[0.0], [1.0]]
+
+
+def test_robust_choice_differs_from_the_optimistic_and_mean_choices():
+    # rows: policy codes; columns: world codes. Row 0 is great in two worlds and a disaster in one.
+    returns = torch.tensor([[10.0, -10.0, 9.0],  # min -10, max 10, mean 3
+                            [1.0, 1.0, 1.5],  # min 1, max 1.5, mean 1.17
+                            [6.0, 0.0, 6.0]])  # min 0, max 6, mean 4
+    assert splt.robust_choice(returns, "min") == 1
+    assert splt.robust_choice(returns, "max") == 0
+    assert splt.robust_choice(returns, "mean") == 2
+    assert splt.robust_choice(torch.tensor([[3.0, 2.0], [2.5, 2.5]])) == 1  # worst cases 2 vs 2.5
+
+
+def test_bernoulli_kl_by_hand_and_its_gradient():
+    logits = torch.tensor([0.0, math.log(4.0), 100.0, -100.0], requires_grad=True)  # p = 0.5, 0.8, ~1, ~0
+    kl = splt.bernoulli_kl(logits)
+    by_hand = 0.8 * math.log(0.8) + 0.2 * math.log(0.2) + math.log(2)  # 0.19274...
+    np.testing.assert_allclose(kl.detach().numpy(), [0.0, by_hand, math.log(2), math.log(2)], atol=1e-6)
+    kl.sum().backward()
+    # d/dl [p log p + (1-p) log(1-p)] = log(p / (1-p)) dp/dl = l p (1-p); 0 where p saturates (no NaN)
+    np.testing.assert_allclose(logits.grad.numpy(), [0.0, math.log(4.0) * 0.16, 0.0, 0.0], atol=1e-6)
+
+
+def test_straight_through_bits_are_binary_and_pass_the_gradient():
+    torch.manual_seed(0)
+    logits = torch.tensor([-1.0, 0.0, 2.0], requires_grad=True)
+    z = splt.straight_through_bits(logits.expand(20_000, 3))
+    assert set(z.detach().unique().tolist()) <= {0.0, 1.0}
+    np.testing.assert_allclose(z.detach().mean(0).numpy(), torch.sigmoid(logits).detach().numpy(), atol=0.015)
+    w = torch.tensor([1.0, 2.0, 3.0])
+    (z[0] * w).sum().backward()
+    p = torch.sigmoid(logits.detach())
+    np.testing.assert_allclose(logits.grad.numpy(), (w * p * (1 - p)).numpy(), atol=1e-6)
+
+
+def test_loss_equals_the_sum_of_hand_computed_terms():
+    out = {"action": torch.tensor([[[0.5], [9.0]]]), "diff": torch.tensor([[[1.0, 2.0], [7.0, 7.0]]]),
+           "reward": torch.tensor([[1.0, 8.0]]), "value": torch.tensor([[0.0, 8.0]]),
+           "world_logits": torch.tensor([[0.0]]), "policy_logits": torch.tensor([[100.0]])}
+    targets = {"action": torch.zeros(1, 2, 1), "diff": torch.zeros(1, 2, 2), "reward": torch.tensor([[3.0, 0.0]]),
+               "value": torch.tensor([[1.0, 0.0]])}
+    valid = torch.tensor([[True, False]])  # the second step is padding: its errors must not count
+    total, pieces = splt.splt_loss(out, targets, valid, action_weight=5.0, beta=0.1)
+    # action 0.5^2 = 0.25; state 1 + 4 = 5; reward (1-3)^2 = 4; value 1; KL world 0 (p = 1/2), policy log 2
+    assert pieces["action"].item() == pytest.approx(0.25) and pieces["state"].item() == pytest.approx(5.0)
+    assert pieces["reward"].item() == pytest.approx(4.0) and pieces["value"].item() == pytest.approx(1.0)
+    assert total.item() == pytest.approx(5 * 0.25 + 5 + 4 + 1 + 0.1 * math.log(2), rel=1e-6)
+
+
+def test_windows_targets_by_hand():
+    data = {"observations": np.array([[0.0, 1, 2, 3], [1, 1, 2, 3], [2, 1, 2, 3]], np.float32),
+            "actions": np.array([[0.1], [0.2], [0.3]], np.float32), "rewards": np.array([1.0, 2.0, 3.0], np.float32),
+            "next_observations": np.array([[1.0, 1, 2, 3], [2, 1, 2, 3], [4, 1, 2, 3]], np.float32),
+            "terminals": np.array([False, False, True]), "timeouts": np.array([False, False, False])}
+    windows = splt.Windows(data, 0.5, 4)
+    ep = windows.episodes[0]
+    np.testing.assert_allclose(ep["value"], [2 + 0.5 * 3, 3, 0])  # V_t = sum_{k>t} gamma^(k-t-1) r_k
+    np.testing.assert_allclose(ep["diff"][:, 0], [1, 1, 2])  # next-state residuals
+    batch, valid = windows.sample(5, np.random.default_rng(0))
+    assert batch["obs"].shape == (5, 4, 4) and batch["reward"].shape == (5, 4)
+    assert valid.sum(1).tolist() == [3 - int(batch["obs"][i, 0, 0]) for i in range(5)]  # padding past the end
+
+
+def test_encoders_see_the_whole_window_and_decoders_only_the_past():
+    model, windows, _ = _model()
+    batch, valid = windows.sample(2, np.random.default_rng(1))
+    obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    valid = torch.ones_like(valid)
+    changed = act_n.clone()
+    changed[:, 4] += 3.0  # the action of step 4 = token 9
+    for net in (model.world_enc, model.policy_enc):  # non-causal: even token 0 sees token 9
+        h0, h1 = net(net.embed(obs_n, act_n), valid=valid.repeat_interleave(2, 1))[0], \
+            net(net.embed(obs_n, changed), valid=valid.repeat_interleave(2, 1))[0]
+        assert not torch.allclose(h0[:, 0], h1[:, 0])
+    for net in (model.world_dec, model.policy_dec):  # causal: tokens 0..8 are untouched, 9.. change
+        h0, h1 = net(net.embed(obs_n, act_n))[0], net(net.embed(obs_n, changed))[0]
+        torch.testing.assert_close(h0[:, :9], h1[:, :9])
+        assert not torch.allclose(h0[:, 9:], h1[:, 9:])
+
+
+def test_encoders_ignore_padding():
+    model, windows, _ = _model()
+    batch, valid = windows.sample(1, np.random.default_rng(2))
+    valid[:, 3:] = False
+    obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    other = obs_n.clone()
+    other[:, 3:] = 42.0  # garbage past the end
+    for a, b in zip(model.encode(obs_n, act_n, valid), model.encode(other, act_n, valid)):
+        torch.testing.assert_close(a, b)
+
+
+def test_latent_changes_every_decoder_token():
+    model, windows, _ = _model()
+    batch, _ = windows.sample(1, np.random.default_rng(3))
+    obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    z0, z1 = torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 0.0]])
+    tokens = model.policy_dec.embed(obs_n, act_n)
+    h0 = model.policy_dec(tokens, offset=model.latent_offset(z0, "policy"))[0]
+    h1 = model.policy_dec(tokens, offset=model.latent_offset(z1, "policy"))[0]
+    assert (h0 - h1).abs().amax(-1).min() > 1e-4  # the first token already differs
+
+
+def test_training_lowers_the_loss_on_a_fixed_batch():
+    model, windows, args = _model(dropout=0.0)
+    model.train()
+    batch, valid = windows.sample(16, np.random.default_rng(0))
+    opt = splt.make_optimizer(model, splt.Args(lr=3e-3))
+    losses = []
+    for _ in range(40):
+        loss, _ = splt.batch_loss(model, batch, valid, args)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.3 * losses[0]
+
+
+def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
+    model, windows, args = _model()
+    space = envs.CarFollowing().action_space
+    planner = splt.Planner(model, args, space)
+    env = envs.CarFollowing()
+    obs, _ = env.reset(seed=0)
+    for _ in range(4):  # build a real context of 3 transitions (the planner keeps the last `context`)
+        action = planner(obs)
+        assert action.shape == (1,) and action.dtype == np.float32 and space.contains(action)
+        obs, *_ = env.step(action)
+    actions, states, _ = planner.last_plan
+    assert planner.last_scores.shape == (8, 4) and actions.shape == (32, 3, 1) and states.shape == (32, 4, 4)
+    # Recompute: teacher-force both decoders over context + plan with each candidate's latent, no cache.
+    hist = planner.history[-4:-1]  # the context the last call used
+    obs_seq = torch.cat([torch.stack([h[0] for h in hist])[None].expand(32, -1, -1), states], 1)  # (32, 7, 4)
+    act_seq = torch.cat([torch.stack([h[1] for h in hist])[None].expand(32, -1, -1), actions], 1)  # (32, 6, 1)
+    obs_n, act_n = model.normalize(obs_seq[:, :-1], act_seq)
+    hp = model.policy_dec(model.policy_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_pi, "policy"))[0]
+    hw = model.world_dec(model.world_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_w, "world"))[0]
+    act_pred = model.action_head(hp[:, 0::2])[:, 3:] * model.act_std + model.act_mean
+    torch.testing.assert_close(act_pred, actions, atol=1e-5, rtol=1e-5)
+    diff = model.world_out(hw[:, 1::2])[0][:, 3:] * model.diff_std + model.diff_mean
+    torch.testing.assert_close(obs_seq[:, 3:-1] + diff, states[:, 1:], atol=1e-4, rtol=1e-5)
+    # the executed action is the chosen candidate's first action (clipped to the action space)
+    i = splt.robust_choice(planner.last_scores, "min")
+    assert planner.history[-1][1].item() == pytest.approx(float(actions[i * 4, 0].clamp(-1, 1)), abs=1e-6)
+
+
+def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
+    a = splt.main(_tiny_args(tmp_path))
+    b = splt.main(_tiny_args(tmp_path, run_dir=str(tmp_path / "again")))
+    assert np.isfinite(a["loss"]) and np.isfinite(a["eval_return"]) and a["loss"] == b["loss"]
+    assert 0 <= a["eval_crash_rate"] <= 1 and a["eval_steps"] > 0
+    model, args = splt.load_model(str(tmp_path / "run" / "checkpoint.pt"))
+    fresh, _, _ = _model(seed=0)  # untrained weights: the checkpoint must hold the trained ones
+    obs = envs.CarFollowing().reset(seed=3)[0]
+    p1, p2 = splt.Planner(model, args), splt.Planner(splt.load_model(str(tmp_path / "again" / "checkpoint.pt"))[0],
+                                                      args)
+    assert np.array_equal(p1(obs), p2(obs))
+    assert not torch.allclose(model.action_head[1].weight, fresh.action_head[1].weight)
+    resumed = splt.main(_tiny_args(tmp_path, train_steps=30, resume=str(tmp_path / "run" / "checkpoint.pt")))
+    assert resumed["step"] == 30
+
+
+def test_main_reads_a_d4rl_file(tmp_path):
+    path = str(tmp_path / "cars.npz")
+    envs.save_dataset(path, envs.car_following_dataset(500, seed=1))
+    out = splt.main(_tiny_args(tmp_path, dataset=path, env_id="CarFollowing-v0", eval_episodes=1))
+    assert np.isfinite(out["eval_return"])
+
+
+@pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
+                                       (["--aggregate", "median"], "--aggregate"),
+                                       (["--context", "8"], "--context"), (["--n-world", "6", "--n-policy", "6"],
+                                                                           "--n-world"),
+                                       (["--train-steps", "-5"], "--train-steps")])
+def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit):
+        splt.parse_args(argv)
+    assert flag in capsys.readouterr().err
