@@ -79,6 +79,7 @@ class Args:
     beam_width: int = 32  # beams kept
     n_expand: int = 2  # samples per beam and planned transition (offline RL)
     cdf_act: float = 0.6  # inverse top-p cut for sampled action tokens
+    decode: str = "beam"  # imitation / goal: beam (most likely action tokens) | sample (after the --cdf-act cut)
     eval_episodes: int = 100  # evaluation episodes
     log_every: int = 200  # updates between log lines
     checkpoint_every: int = 1_000  # updates between checkpoints
@@ -103,6 +104,7 @@ def validate(args):
     if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0:
         raise ValueError("--lr must be positive, --warmup and --weight-decay non-negative")
     choices = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
+               "decode": ("beam", "sample"),
                "device": ("auto", "cpu", "cuda")}
     for name, allowed in choices.items():
         if getattr(args, name) not in allowed:
@@ -385,10 +387,18 @@ class Planner:
 
     @torch.no_grad()
     def imitate(self, context, obs, goal=None):
-        """Imitation / goal reaching: the most likely action tokens after the prefix."""
+        """Imitation / goal reaching: the most likely action tokens after the prefix (`--decode beam`), or
+        action tokens sampled one by one after the inverse top-p cut (`--decode sample`)."""
         logits, cache = self.prefix(context, obs, goal)
-        seqs, _ = beam_search(self.step, logits, cache, self.act_dim, self.args.beam_width)
-        return seqs[0].cpu().numpy()
+        if self.args.decode == "beam":
+            seqs, _ = beam_search(self.step, logits, cache, self.act_dim, self.args.beam_width)
+            return seqs[0].cpu().numpy()
+        tokens = []
+        for i in range(self.act_dim):
+            tokens.append(torch.multinomial(filter_cdf(logits, self.args.cdf_act).softmax(-1), 1)[:, 0])
+            if i < self.act_dim - 1:
+                logits, cache = self.step(tokens[-1], cache)
+        return torch.cat(tokens).cpu().numpy()
 
     @torch.no_grad()
     def plan(self, context, obs):

@@ -155,7 +155,8 @@ def test_training_lowers_the_loss_on_a_fixed_batch():
 
 
 @pytest.mark.parametrize("kw", [dict(task="offline_rl"), dict(dataset="car_following_idm", task="imitation"),
-                                dict(dataset="four_rooms", task="goal", strategy="uniform")])
+                                dict(dataset="four_rooms", task="goal", strategy="uniform"),
+                                dict(dataset="four_rooms", task="goal", strategy="uniform", decode="sample")])
 def test_main_smoke_runs_plan_valid_actions(tmp_path, kw):
     out = tt.main(_tiny_args(tmp_path, **kw))
     assert np.isfinite(out["loss"]) and np.isfinite(out["eval_return"])
@@ -178,7 +179,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
 
 
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
-                                       (["--strategy", "log"], "--strategy"), (["--task", "goal"], "--task"),
+                                       (["--strategy", "log"], "--strategy"),
+                                       (["--decode", "greedy"], "--decode"), (["--task", "goal"], "--task"),
                                        (["--n-embd", "30", "--n-head", "4"], "--n-embd")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):

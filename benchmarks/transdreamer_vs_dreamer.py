@@ -1,0 +1,85 @@
+"""TransDreamer against Dreamer at the same environment-step budget: the paper's memory question at laptop scale.
+
+    python benchmarks/transdreamer_vs_dreamer.py run ALGO TASK [flags]   # ALGO: transdreamer | dreamer
+    python benchmarks/transdreamer_vs_dreamer.py plot TASK              # all saved runs of TASK in one figure
+
+TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
+(InvertedPendulum-v5). Each run writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and copies its metrics to
+docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot`
+draws success (or return) against steps and minutes for every saved run and prints the final table. Extra flags
+go to the algorithm's script (e.g. --seed 1 --total-steps 20000 --threads 1).
+"""
+
+import csv
+import glob
+import os
+import shutil
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+DOCS = os.path.join(os.path.dirname(__file__), "..", "docs")
+TASKS = {
+    "balls3": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "40000",
+               "--eval-every", "5000", "--eval-episodes", "50"],
+    "balls2": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "2", "--total-steps", "40000",
+               "--eval-every", "5000", "--eval-episodes", "50"],
+    "pendulum": ["--env-id", "InvertedPendulum-v5", "--total-steps", "20000", "--prefill", "2500",
+                 "--eval-every", "2000", "--eval-episodes", "10"],
+}
+
+
+def run(algo, task, extra):
+    if algo == "transdreamer":
+        import transdreamer as module
+    elif algo == "dreamer":
+        import dreamer as module
+    else:
+        sys.exit(f"unknown algorithm {algo!r}: transdreamer or dreamer")
+    args = module.parse_args(TASKS[task] + ["--save-figures"] + extra)
+    args.run_dir = args.run_dir or f"runs/bench_{algo}_{task}_seed{args.seed}"
+    result = module.main(args)
+    os.makedirs(DOCS, exist_ok=True)
+    stem = os.path.join(DOCS, f"compare_{task}_{algo}_seed{args.seed}")
+    shutil.copy(os.path.join(args.run_dir, "metrics.csv"), stem + ".csv")
+    shutil.copy(os.path.join(args.run_dir, "open_loop.png"), stem + "_open_loop.png")
+    print(result)
+
+
+def plot(task):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    balls = task.startswith("balls")
+    y_key = "eval_success" if balls else "eval_return"
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    print("| run | env steps | minutes | eval return | eval success |")
+    print("| --- | --- | --- | --- | --- |")
+    for path in sorted(glob.glob(os.path.join(DOCS, f"compare_{task}_*_seed*.csv"))):
+        name = os.path.basename(path)[len(f"compare_{task}_"):-4]
+        rows = [r for r in csv.DictReader(open(path)) if r["eval_return"] != ""]
+        style = "o-" if name.startswith("transdreamer") else "s--"
+        for ax, x_key in zip(axes, ("step", "wall_min")):
+            ax.plot([float(r[x_key]) for r in rows], [float(r[y_key]) for r in rows], style, label=name)
+        last = rows[-1]
+        print(f"| {name} | {last['step']} | {float(last['wall_min']):.1f} | {float(last['eval_return']):.2f} | "
+              f"{float(last['eval_success']):.2f} |")
+    for ax, label in zip(axes, ("environment steps", "wall-clock minutes")):
+        ax.set_xlabel(label)
+        ax.set_ylabel("success rate" if balls else "evaluation return")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"TransDreamer vs Dreamer: {task}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(os.path.join(DOCS, f"compare_{task}.png"), dpi=110)
+    print(f"wrote docs/compare_{task}.png")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 4 and sys.argv[1] == "run":
+        run(sys.argv[2], sys.argv[3], sys.argv[4:])
+    elif len(sys.argv) == 3 and sys.argv[1] == "plot":
+        plot(sys.argv[2])
+    else:
+        sys.exit(__doc__)

@@ -1,0 +1,292 @@
+"""transdreamer.py: TSSM causality, myopic posterior, cache == recompute; lambda-returns and KL by hand; smoke."""
+
+import csv
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import transdreamer as td
+
+TINY = dict(deter=32, n_layer=2, n_head=2, hidden=32, stoch=4, classes=4, cnn_depth=4, batch_size=4, seq_len=10,
+            horizon=4, imag_starts=12)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# lambda_return and kl_loss: the same hand-worked cases as dreamer.py (this file has its own copies)
+# ---------------------------------------------------------------------------------------------------------------
+def test_lambda_return_limits_and_hand_worked_case():
+    g = torch.Generator().manual_seed(0)
+    r, v, d = torch.randn(6, 3, generator=g), torch.randn(7, 3, generator=g), torch.rand(6, 3, generator=g)
+    torch.testing.assert_close(td.lambda_return(r, v, d, 0.0), r + d * v[1:])  # one-step targets
+    mc = torch.zeros_like(r)
+    for t in range(6):  # lambda = 1: sum_k (prod_{t<=j<k} d_j) r_k + (prod_{t<=j<H} d_j) v_H
+        scale = torch.ones(3)
+        for k in range(t, 6):
+            mc[t] += scale * r[k]
+            scale = scale * d[k]
+        mc[t] += scale * v[6]
+    torch.testing.assert_close(td.lambda_return(r, v, d, 1.0), mc)
+    exact = v.clone()  # values that are the true returns make lambda irrelevant
+    for t in reversed(range(6)):
+        exact[t] = r[t] + d[t] * exact[t + 1]
+    for lam in (0.0, 0.5, 1.0):
+        torch.testing.assert_close(td.lambda_return(r, exact, d, lam), exact[:-1])
+    # R_4 = 1 + 0.8 (0.25*3 + 0.75*3) = 3.4; R_3 = 0.5 (0.25*-5 + 0.75*3.4) = 0.65; R_2 = -1 + (1.25 + 0.4875)
+    # = 0.7375; R_1 = 0.9 (0.25 + 0.553125) = 0.7228125; R_0 = 1 + 0.5 (0.75 + 0.542109375) = 1.6460546875
+    r = torch.tensor([1.0, 0, -1, 0, 1])
+    d = torch.tensor([0.5, 0.9, 1, 0.5, 0.8])
+    v = torch.tensor([123.0, 3, 1, 5, -5, 3])
+    expected = torch.tensor([1.6460546875, 0.7228125, 0.7375, 0.65, 3.4])
+    torch.testing.assert_close(td.lambda_return(r, v, d, 0.75), expected)
+    torch.testing.assert_close(td.lambda_return(r[:, None, None], v[:, None, None], d[:, None, None], 0.75),
+                               expected[:, None, None])
+
+
+POST_P, PRIOR_P = [[0.5, 0.5], [0.9, 0.1]], [[0.25, 0.75], [0.5, 0.5]]
+HAND_KL = 0.5 * math.log(2) + 0.5 * math.log(2 / 3) + 0.9 * math.log(1.8) + 0.1 * math.log(0.2)
+
+
+def _logits(p):
+    return torch.log(torch.tensor(p)).flatten()[None].requires_grad_(True)
+
+
+def test_kl_loss_value_balance_and_free_nats():
+    post, prior = _logits(POST_P), _logits(PRIOR_P)
+    loss, value = td.kl_loss(post, prior, balance=0.8, free=0.0, classes=2)
+    assert value.item() == pytest.approx(HAND_KL, rel=1e-5) and loss.item() == pytest.approx(HAND_KL, rel=1e-5)
+    g_post, g_prior = torch.autograd.grad(loss, (post, prior))
+    post2, prior2 = _logits(POST_P), _logits(PRIOR_P)
+    q = torch.softmax(post2.reshape(-1, 2), -1)
+    plain = (q * (torch.log_softmax(post2.reshape(-1, 2), -1) - torch.log_softmax(prior2.reshape(-1, 2), -1))).sum()
+    p_post, p_prior = torch.autograd.grad(plain, (post2, prior2))
+    torch.testing.assert_close(g_prior, 0.8 * p_prior)
+    torch.testing.assert_close(g_post, 0.2 * p_post)
+    loss, _ = td.kl_loss(post, prior, balance=0.8, free=1.0, classes=2)  # KL 0.51 < 1 nat: clamped, no gradient
+    assert loss.item() == pytest.approx(1.0)
+    grads = torch.autograd.grad(loss, (post, prior), allow_unused=True)
+    assert all(g is None or torch.all(g == 0) for g in grads)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the TSSM
+# ---------------------------------------------------------------------------------------------------------------
+def _agent_and_batch(env_id="HiddenOrderBalls-v0", steps=300, **overrides):
+    args = td.Args(**{**TINY, **overrides, "env_id": env_id})
+    torch.manual_seed(0)
+    env = envs.make_env(env_id, seed=0, **td.env_kwargs(args))
+    discrete = hasattr(env.action_space, "n")
+    act_dim = env.action_space.n if discrete else env.action_space.shape[0]
+    obs_shape = env.observation_space.shape
+    agent = td.TransDreamer(obs_shape, act_dim, discrete, args)
+    for p in agent.wm.tssm.parameters():  # zero-initialised positions would hide position bugs
+        if p.dim() == 2 and p.shape[0] == args.seq_len:
+            torch.nn.init.normal_(p, std=0.3)
+    replay = td.Replay(2 * steps, obs_shape, td.as_obs(env.observation_space.sample()).dtype, act_dim)
+    obs, _ = env.reset(seed=0)
+    replay.add(td.as_obs(obs), np.zeros(act_dim), 0.0, 1.0, 1.0)
+    for _ in range(steps):
+        a = env.action_space.sample()
+        obs, r, term, trunc, _ = env.step(a)
+        replay.add(td.as_obs(obs), td.from_env_action(a, env.action_space), r, 0.0 if term else 1.0, 0.0)
+        if term or trunc:
+            obs, _ = env.reset()
+            replay.add(td.as_obs(obs), np.zeros(act_dim), 0.0, 1.0, 1.0)
+    batch = replay.sample(args.batch_size, args.seq_len, np.random.default_rng(0), "cpu")
+    return agent, batch
+
+
+def _embed(agent, batch):
+    return agent.wm.encoder(batch["obs"].flatten(0, 1)).unflatten(0, batch["obs"].shape[:2]).detach()
+
+
+def test_changing_step_t_changes_no_prior_before_t_plus_1():
+    agent, batch = _agent_and_batch()
+    embed, t = _embed(agent, batch), 5
+    is_first = torch.zeros(embed.shape[:2])
+    with torch.no_grad():
+        base = agent.wm.tssm.observe(embed, batch["prev_action"], is_first, sample=False)
+        changed = embed.clone()
+        changed[:, t] += 3.0
+        prev = batch["prev_action"].clone()
+        prev[:, t + 1] = prev[:, t + 1].roll(1, -1)  # and the action taken at t
+        out = agent.wm.tssm.observe(changed, prev, is_first, sample=False)
+    torch.testing.assert_close(out["prior"][:, :t + 1], base["prior"][:, :t + 1])  # priors of steps 0 .. t
+    torch.testing.assert_close(out["h"][:, :t + 1], base["h"][:, :t + 1])
+    assert not torch.allclose(out["prior"][:, t + 1:], base["prior"][:, t + 1:])
+
+
+def test_myopic_posterior_depends_on_x_t_only():
+    agent, batch = _agent_and_batch()
+    embed = _embed(agent, batch)
+    is_first = torch.zeros(embed.shape[:2])
+    with torch.no_grad():
+        base = agent.wm.tssm.observe(embed, batch["prev_action"], is_first, sample=False)
+        changed = embed.clone()
+        changed[:, 3] += 3.0  # x_3 changes
+        out = agent.wm.tssm.observe(changed, batch["prev_action"], is_first, sample=False)
+    torch.testing.assert_close(out["post"][:, 4:], base["post"][:, 4:])  # q(z_t) for t > 3 untouched
+    torch.testing.assert_close(out["post"][:, :3], base["post"][:, :3])
+    assert not torch.allclose(out["post"][:, 3], base["post"][:, 3])
+    assert not torch.allclose(out["prior"][:, 4:], base["prior"][:, 4:])  # while the prior does see it
+
+
+def test_episode_start_cuts_attention_inside_a_window():
+    agent, batch = _agent_and_batch()
+    embed = _embed(agent, batch)
+    is_first = torch.zeros(embed.shape[:2])
+    is_first[:, 4] = 1.0
+    with torch.no_grad():
+        a = agent.wm.tssm.observe(embed, batch["prev_action"], is_first, sample=False)
+        changed = embed.clone()
+        changed[:, :4] += 5.0  # a different previous episode
+        b = agent.wm.tssm.observe(changed, batch["prev_action"], is_first, sample=False)
+    assert torch.all(a["h"][:, 4] == 0)  # h at an episode start is the initial state
+    assert not torch.allclose(a["h"][:, 3], b["h"][:, 3])
+    torch.testing.assert_close(a["h"][:, 4:], b["h"][:, 4:])
+
+
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_cached_imagination_equals_recomputation(env_id):
+    agent, batch = _agent_and_batch(env_id)
+    batch["is_first"][:, 3] = 1.0  # some starts have a history cut by an episode start
+    with torch.no_grad():
+        _, _, states = agent.world_model_loss(batch)
+        start = agent.start_states(states, batch, np.random.default_rng(1))
+        torch.manual_seed(2)
+        cached = agent.imagine(start, cache=True)
+        torch.manual_seed(2)
+        full = agent.imagine(start, cache=False)
+    assert cached[0].shape == (agent.args.horizon + 1, agent.args.imag_starts, agent.wm.feat_dim)
+    for a, b in zip(cached, full):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+class FixedAction:
+    """A stand-in policy that always takes the given actions."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def sample(self):
+        return self.action
+
+    def log_prob(self, action):
+        return torch.zeros(len(action))
+
+    def entropy(self):
+        return torch.zeros(len(self.action))
+
+
+def test_imagination_starts_from_the_training_states():
+    # the first imagined h must be what training computes one step later when the actor takes the real action
+    agent, batch = _agent_and_batch()
+    batch["is_first"].zero_()
+    with torch.no_grad():
+        states = agent.wm.tssm.observe(_embed(agent, batch), batch["prev_action"], batch["is_first"], sample=False)
+        start = agent.start_states(states, batch, np.random.default_rng(0))
+        agent.args.horizon = 1
+        real_action = batch["prev_action"][start["b"], start["t"] + 1]
+        agent.actor.dist = lambda feat: FixedAction(real_action)
+        feats = agent.imagine(start)[0]
+    torch.testing.assert_close(feats[1, :, :agent.args.deter], states["h"][start["b"], start["t"] + 1],
+                               atol=1e-5, rtol=1e-5)
+
+
+def test_world_model_overfits_a_fixed_batch():
+    agent, batch = _agent_and_batch(model_lr=3e-3, kl_free=0.0)
+    losses = []
+    for _ in range(60):
+        loss, _, _ = agent.world_model_loss(batch)
+        agent._step("model", loss, agent.wm)
+        losses.append(loss.item())
+    assert np.isfinite(losses).all() and losses[-1] < losses[0] / 4
+
+
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_behaviour_updates_leave_the_world_model_unchanged(env_id):
+    agent, batch = _agent_and_batch(env_id, steps=250)
+    _, _, states = agent.world_model_loss(batch)
+    before = {k: v.clone() for k, v in agent.wm.state_dict().items()}
+    actor_before = [p.clone() for p in agent.actor.parameters()]
+    for _ in range(3):
+        actor_loss, critic_loss, metrics = agent.behaviour_loss(agent.start_states(states, batch,
+                                                                                   np.random.default_rng(0)))
+        agent._step("actor", actor_loss, agent.actor)
+        agent._step("critic", critic_loss, agent.critic)
+    assert all(torch.equal(before[k], v) for k, v in agent.wm.state_dict().items())
+    assert all(p.grad is None for p in agent.wm.parameters()) and all(p.requires_grad for p in agent.wm.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, agent.actor.parameters()))
+    assert np.isfinite(list(metrics.values())).all()
+
+
+def test_acting_keeps_the_last_context_tokens():
+    agent, batch = _agent_and_batch()
+    history = agent.initial_state("cpu")
+    for t in range(12):
+        action, history = agent.act(batch["obs"][:1, t % 10], history, explore=True)
+        assert action.shape == (1, 4) and action.sum() == 1
+    assert history.shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# main, checkpoints, flags
+# ---------------------------------------------------------------------------------------------------------------
+def _tiny_main_args(tmp_path, env_id="HiddenOrderBalls-v0", **kw):
+    values = dict(TINY, env_id=env_id, total_steps=240, prefill=100, pretrain=2, train_every=10, eval_every=240,
+                  eval_episodes=1, log_every=80, checkpoint_every=120, run_dir=str(tmp_path / "run"))
+    values.update(kw)
+    return td.Args(**values)
+
+
+@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
+def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
+    out = td.main(_tiny_main_args(tmp_path / "a", env_id))
+    for k in ("model_loss", "kl", "actor_loss", "critic_loss", "eval_return"):
+        assert np.isfinite(out[k]), k
+    again = td.main(_tiny_main_args(tmp_path / "b", env_id))
+    assert out["model_loss"] == again["model_loss"] and out["actor_loss"] == again["actor_loss"]
+    rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
+    assert [int(r["step"]) for r in rows] == [80, 160, 240]
+
+
+def test_checkpoint_round_trip_and_resume(tmp_path):
+    args = _tiny_main_args(tmp_path, save_figures=True)
+    td.main(args)
+    run = tmp_path / "run"
+    assert (run / "open_loop.png").exists()
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    agents = []
+    for _ in range(2):
+        agent = td.TransDreamer(env.observation_space.shape, 4, True, args)
+        replay = td.Replay(1000, env.observation_space.shape, np.uint8, 4)
+        counters = td.load_checkpoint(str(run / "checkpoint.pt"), agent, replay, np.random.default_rng())
+        agents.append(agent)
+    assert counters["step"] == 240 and replay.size > 240
+    torch.manual_seed(args.seed)
+    fresh = td.TransDreamer(env.observation_space.shape, 4, True, args)
+    assert any(not torch.equal(a, b) for a, b in zip(fresh.wm.parameters(), agents[0].wm.parameters()))
+    obs = torch.as_tensor(env.reset(seed=3)[0])[None]
+    actions = []
+    for agent in agents:
+        history = agent.initial_state("cpu")
+        for _ in range(3):
+            action, history = agent.act(obs, history, explore=False)
+        actions.append(action)
+    torch.testing.assert_close(actions[0], actions[1])
+    resumed = td.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
+    assert resumed["step"] == 320 and resumed["updates"] > counters["updates"]
+    assert [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))] == [80, 160, 240, 320]
+
+
+@pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
+                                       (["--horizon", "40"], "--horizon"), (["--total-steps", "-5"], "--total-steps"),
+                                       (["--deter", "30", "--n-head", "4"], "--deter"),
+                                       (["--gamma", "1.5"], "--gamma")])
+def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit):
+        td.parse_args(argv)
+    assert flag in capsys.readouterr().err

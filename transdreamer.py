@@ -1,0 +1,781 @@
+"""TransDreamer: Dreamer whose world model is a Transformer State Space Model (TSSM) instead of an RNN.
+
+Paper: "TransDreamer: Reinforcement Learning with Transformer World Models", Chang Chen, Yi-Fu Wu, Jaesik Yoon,
+Sungjin Ahn, 2022, arXiv:2202.09481. Behaviour learning follows DreamerV2 ("Mastering Atari with Discrete World
+Models", Hafner et al. 2021, arXiv:2010.02193). Reference implementation checked against: changchencc/TransDreamer
+(`model/modules_transformer.py`, `model/dreamer.py`, `configs/`).
+
+Implementation details:
+ 1. Replay as in dreamer.py: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps.
+ 2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)) alone: no recurrent state enters it, so all T posteriors
+    of a window are computed at once. z is `stoch` categorical variables of `classes` classes, straight-through.
+ 3. TSSM: token_t = ELU(Linear([z_t, a_t])) (the posterior sample at t with the action taken at t); a causal
+    pre-LN transformer (nanoGPT blocks, learned positions within the window) whose output at t is the
+    deterministic state h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is masked to steps <= t of
+    the same episode; at an episode start h_t = 0 (and the prior is that of h = 0), as the RSSM resets.
+    Training computes all T steps in parallel.
+ 4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
+    continuation (Bernoulli logits).
+ 5. Loss: the TSSM negative ELBO, sum_t [eta_x NLL(x_t) + eta_r NLL(r_t) + eta_c NLL(c_t)] + kl_scale *
+    balanced KL(q(z_t | x_t) || p(z_t | h_t)) with balance 0.8 and free nats, averaged over the window.
+ 6. Imagination (world model frozen): K start states (b, t) drawn at random from the batch, t <= T - 1 - H so
+    that every imagined position is one the transformer was trained on; the real tokens before t (same episode)
+    are the context. Each imagined step appends one token [z, a] (prior sample, actor action) and reads h from
+    the output; a key-value cache makes each step cost one token (`cache=False` recomputes the whole sequence
+    every step, as the reference does; both give the same states).
+ 7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
+    REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic.
+ 8. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's output over them
+    (recomputed each step, positions 0..); actions are sampled in training and the mode is used in evaluation.
+
+Deviations from the paper and the reference code (all for a 2-core CPU):
+ - Small networks (2 blocks of 128-d, 4 heads, 16 x 16 latents, CNN depth 16 on 16x16 images, windows 16 x 32)
+   instead of 6 blocks of 600-d, 32 x 32 latents, 64x64 images and 50 x 50 windows.
+ - h is the last block's output (the reference concatenates every block's output); learned positions instead of
+   sinusoidal ones; loss terms averaged over time (the reference sums them and divides by 15).
+ - Starts are K random (b, t) pairs each with its own history (the reference shares one random t across the
+   batch); a key-value cache instead of recomputing the window at every imagined step.
+ - The image decoder is dreamer.py's (a linear layer onto a half-resolution grid, one transposed conv, one conv).
+"""
+
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import os
+import random
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.distributions as td
+import torch.nn as nn
+import torch.nn.functional as F
+
+import envs
+
+
+@dataclass
+class Args:
+    env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
+    num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
+    seed: int = 0  # seeds random, numpy, torch, the env and its action space
+    device: str = "auto"  # auto | cpu | cuda
+    total_steps: int = 40_000  # environment steps
+    prefill: int = 5_000  # random-policy steps before training starts
+    pretrain: int = 100  # updates on the prefill data before the agent acts
+    train_every: int = 5  # environment steps per update
+    batch_size: int = 16  # sequences per update (B)
+    seq_len: int = 32  # steps per sequence (T)
+    deter: int = 128  # transformer width (the deterministic state h)
+    n_layer: int = 2  # transformer blocks
+    n_head: int = 4  # attention heads
+    stoch: int = 16  # latent variables (TransDreamer: 32)
+    classes: int = 16  # classes per latent variable (TransDreamer: 32)
+    hidden: int = 128  # MLP width
+    cnn_depth: int = 16  # channels of the first conv layer
+    eta_reward: float = 1.0  # weight of the reward NLL
+    eta_cont: float = 1.0  # weight of the continuation NLL (the reference: 5)
+    kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
+    kl_free: float = 1.0  # free nats, applied to the batch-mean KL
+    kl_scale: float = 1.0  # weight of the KL term
+    imag_starts: int = 256  # K: start states per update
+    horizon: int = 15  # imagination horizon H
+    gamma: float = 0.99  # discount
+    lambda_: float = 0.95  # lambda of the lambda-returns
+    actor_entropy: float = 3e-3  # entropy bonus eta
+    target_every: int = 100  # updates between slow-critic copies
+    model_lr: float = 1e-3  # world-model learning rate
+    actor_lr: float = 2e-4  # actor learning rate
+    critic_lr: float = 3e-4  # critic learning rate
+    eval_every: int = 5_000  # environment steps between evaluations
+    eval_episodes: int = 10  # episodes per evaluation (mode actions)
+    log_every: int = 1_000  # environment steps between log lines
+    checkpoint_every: int = 10_000  # environment steps between checkpoints
+    resume: str = ""  # checkpoint path to continue from
+    run_dir: str = ""  # output folder (default runs/transdreamer__{env}__{seed}__{time})
+    save_figures: bool = False  # write the open-loop prediction figure into the run folder at the end
+    threads: int = 0  # torch CPU threads (0: torch's default)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    positive = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "n_layer", "n_head", "stoch",
+                "classes", "hidden", "cnn_depth", "imag_starts", "horizon", "target_every", "eval_every",
+                "eval_episodes", "log_every", "checkpoint_every"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.prefill < args.seq_len:
+        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
+    if args.horizon > args.seq_len - 1:
+        raise ValueError(f"--horizon ({args.horizon}) must be below --seq-len ({args.seq_len}): imagined steps "
+                         f"use the positions the transformer was trained on")
+    if args.deter % args.n_head:
+        raise ValueError(f"--deter ({args.deter}) must be divisible by --n-head ({args.n_head})")
+    for name in ["model_lr", "actor_lr", "critic_lr"]:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ["kl_balance", "gamma", "lambda_"]:
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    for name in ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]:
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(args, name)}")
+    if args.device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"--device must be one of auto, cpu, cuda, got {args.device!r}")
+    if args.env_id not in gym.registry:
+        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
+                         f"InvertedPendulum-v5 or Pendulum-v1")
+    if args.resume and not os.path.isfile(args.resume):
+        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+
+
+# ------------------------------------------------- networks ---------------------------------------------------
+def mlp(inp, hidden, out, layers=2):
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+class Encoder(nn.Module):
+    """x -> e. Images (B, 3, H, W) uint8: a CNN; vectors (B, D): an MLP."""
+
+    def __init__(self, obs_shape, depth, hidden):
+        super().__init__()
+        self.image = len(obs_shape) == 3
+        if self.image:
+            c, h, w = obs_shape
+            self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
+            self.net = nn.Sequential(
+                nn.Conv2d(c, depth, 4, 2, 1), nn.ELU(),  # (B, d, H/2, W/2)
+                nn.Conv2d(depth, 2 * depth, 4, 2, 1), nn.ELU(),  # (B, 2d, H/4, W/4)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1), nn.ELU(), nn.Flatten())  # (B, 4d * H/8 * W/8)
+            self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
+        else:
+            self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
+            self.out_dim = hidden
+
+    def forward(self, x):
+        if self.image:
+            x = F.pad(x.float() / 255.0 - 0.5, (0, self.pad[1], 0, self.pad[0]))
+        return self.net(x)
+
+
+class Decoder(nn.Module):
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
+    (in [-0.5, 0.5] units); vectors: an MLP."""
+
+    def __init__(self, feat_dim, obs_shape, depth, hidden):
+        super().__init__()
+        self.obs_shape, self.image = obs_shape, len(obs_shape) == 3
+        if self.image:
+            c, h, w = obs_shape
+            self.grid = (2 * depth, (h + 1) // 2, (w + 1) // 2)
+            self.net = nn.Sequential(
+                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid), nn.ELU(),
+                nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),  # (N, d, H, W)
+                nn.Conv2d(depth, c, 3, 1, 1))  # (N, c, H, W)
+        else:
+            self.net = mlp(feat_dim, hidden, obs_shape[0])
+
+    def forward(self, feat):
+        if not self.image:
+            return self.net(feat)
+        x = self.net(feat.reshape(-1, feat.shape[-1]))[:, :, :self.obs_shape[1], :self.obs_shape[2]]
+        return x.reshape(*feat.shape[:-1], *self.obs_shape)
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block (nanoGPT) whose attention can append to a key-value cache."""
+
+    def __init__(self, d, n_head):
+        super().__init__()
+        self.n_head = n_head
+        self.ln_1, self.ln_2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+
+    def forward(self, x, allowed, past=None):
+        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S - L, hs)."""
+        B, L, d = x.shape
+        q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
+                   for t in self.qkv(self.ln_1(x)).split(d, 2))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        x = x + self.proj(y.transpose(1, 2).reshape(B, L, d))
+        return x + self.mlp(self.ln_2(x)), (k, v)
+
+
+class TSSM(nn.Module):
+    """Transformer state-space model: myopic posterior q(z_t | x_t), prior p(z_{t+1} | h_{t+1}) with
+    h_{t+1} = Transformer(token_0 .. token_t), token_t = ELU(Linear([z_t, a_t]))."""
+
+    def __init__(self, embed_dim, act_dim, a):
+        super().__init__()
+        self.stoch, self.classes, self.deter = a.stoch, a.classes, a.deter
+        self.z_dim = a.stoch * a.classes
+        self.token = nn.Sequential(nn.Linear(self.z_dim + act_dim, a.deter), nn.ELU())
+        self.pos = nn.Parameter(torch.zeros(a.seq_len, a.deter))  # positions within the window
+        self.blocks = nn.ModuleList([Block(a.deter, a.n_head) for _ in range(a.n_layer)])
+        self.ln_f = nn.LayerNorm(a.deter)
+        self.prior_net = mlp(a.deter, a.hidden, self.z_dim, layers=1)
+        self.post_net = mlp(embed_dim, a.hidden, self.z_dim, layers=1)  # sees x_t only
+
+    def sample(self, logits, mode=False):
+        logits = logits.reshape(*logits.shape[:-1], self.stoch, self.classes)
+        z = F.one_hot(logits.argmax(-1), self.classes).float() if mode else straight_through_sample(logits)
+        return z.flatten(-2)
+
+    def transformer(self, tokens, pos, allowed, cache=None):
+        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L, d), cache."""
+        x, layers = tokens + self.pos[pos], []
+        for i, block in enumerate(self.blocks):
+            x, present = block(x, allowed, None if cache is None else cache[i])
+            layers.append(present)
+        return self.ln_f(x), layers
+
+    def observe(self, embed, prev_action, is_first, sample=True):
+        """A window in parallel: embed (B, T, E), prev_action (B, T, A) (a_{t-1}), is_first (B, T).
+        Returns h (B, T, d), z, post and prior logits (B, T, z_dim)."""
+        B, T = embed.shape[:2]
+        post = self.post_net(embed)
+        z = self.sample(post, mode=not sample)
+        tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t] for t < T - 1
+        pos = torch.arange(T - 1, device=embed.device).expand(B, -1)
+        out, kv = self.transformer(tokens, pos, episode_mask(is_first[:, :-1]))  # out[t] = h_{t+1}
+        h = torch.cat([torch.zeros_like(out[:, :1]), out], 1) * (1 - is_first[..., None])  # h_0 = 0; resets
+        return {"h": h, "z": z, "post": post, "prior": self.prior_net(h), "kv": kv}
+
+
+def episode_mask(is_first):
+    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one episode."""
+    episode = is_first.cumsum(1)  # episode index of each step inside the window
+    L = is_first.shape[1]
+    causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()
+    return (causal & (episode[:, :, None] == episode[:, None, :]))[:, None]
+
+
+class Actor(nn.Module):
+    """pi(a | s): categorical over Discrete actions, or a tanh-transformed Gaussian in [-1, 1]^A."""
+
+    def __init__(self, feat_dim, act_dim, hidden, discrete):
+        super().__init__()
+        self.discrete = discrete
+        self.net = mlp(feat_dim, hidden, act_dim if discrete else 2 * act_dim)
+
+    def dist(self, feat):
+        out = self.net(feat)
+        if self.discrete:
+            return td.OneHotCategorical(logits=out)
+        mean, std = out.chunk(2, -1)
+        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
+        return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
+
+    def mode(self, feat):
+        if self.discrete:
+            logits = self.net(feat)
+            return F.one_hot(logits.argmax(-1), logits.shape[-1]).float()
+        return torch.tanh(5 * torch.tanh(self.net(feat).chunk(2, -1)[0] / 5))
+
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_shape, act_dim, a):
+        super().__init__()
+        self.encoder = Encoder(obs_shape, a.cnn_depth, a.hidden)
+        self.tssm = TSSM(self.encoder.out_dim, act_dim, a)
+        self.feat_dim = a.deter + self.tssm.z_dim
+        self.decoder = Decoder(self.feat_dim, obs_shape, a.cnn_depth, a.hidden)
+        self.reward = mlp(self.feat_dim, a.hidden, 1)
+        self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
+
+
+# ------------------------------------------------- the maths --------------------------------------------------
+def straight_through_sample(logits):
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    probs = torch.softmax(logits, -1)
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
+    index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: exactly one-hot
+
+
+def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
+    """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and p(z_t | h_t)):
+
+        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
+
+    `post` and `prior` are logits (..., stoch * classes). Both terms have the value of KL(q || p); the prior
+    receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats the mean is clamped and
+    passes no gradient. Returns (loss, mean KL value)."""
+    def kl(q, p):
+        dist = lambda x: td.Independent(td.OneHotCategorical(logits=x.reshape(*x.shape[:-1], -1, classes)), 1)
+        return td.kl_divergence(dist(q), dist(p)).mean()
+
+    lhs, rhs = kl(post.detach(), prior), kl(post, prior.detach())
+    loss = balance * torch.clamp(lhs, min=free) + (1 - balance) * torch.clamp(rhs, min=free)
+    return loss, lhs.detach()
+
+
+def lambda_return(rewards, values, discounts, lambda_):
+    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
+
+    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0 .. s_H.
+    Returns (H, ...)."""
+    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
+    returns, R = [], values[-1]
+    for t in reversed(range(rewards.shape[0])):
+        R = rewards[t] + discounts[t] * ((1 - lambda_) * values[t + 1] + lambda_ * R)
+        returns.append(R)
+    return torch.stack(returns[::-1])
+
+
+@contextmanager
+def frozen(module):
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+# ------------------------------------------------- the agent --------------------------------------------------
+class TransDreamer(nn.Module):
+    """World model (TSSM) + actor + critic (+ slow target critic), with one optimizer each."""
+
+    def __init__(self, obs_shape, act_dim, discrete, args):
+        super().__init__()
+        self.args, self.discrete, self.act_dim = args, discrete, act_dim
+        self.wm = WorldModel(obs_shape, act_dim, args)
+        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete)
+        self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
+        self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
+                     "critic": adam(self.critic, args.critic_lr)}
+        self.updates = 0
+
+    def _step(self, name, loss, module):
+        self.opts[name].zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(module.parameters(), 100.0)
+        self.opts[name].step()
+
+    def world_model_loss(self, batch):
+        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics, states)."""
+        a, wm = self.args, self.wm
+        obs = batch["obs"]
+        B, T = obs.shape[:2]
+        embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
+        states = wm.tssm.observe(embed, batch["prev_action"], batch["is_first"])
+        feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
+        target = obs.float() / 255.0 - 0.5 if obs.dtype == torch.uint8 else obs
+        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
+        reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
+        cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
+        kl, kl_value = kl_loss(states["post"], states["prior"], a.kl_balance, a.kl_free, a.classes)
+        loss = recon + a.eta_reward * reward + a.eta_cont * cont + a.kl_scale * kl
+        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(), "reward_loss": reward.item(),
+                   "cont_loss": cont.item(), "kl": kl_value.item()}
+        return loss, metrics, states
+
+    def start_states(self, states, batch, rng):
+        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and the
+        keys and values the training pass computed for it (the first C = T - 1 - H tokens: all a start can see)."""
+        B, T = batch["is_first"].shape
+        K, C = self.args.imag_starts, T - 1 - self.args.horizon
+        b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
+        t = torch.as_tensor(rng.integers(0, C + 1, K), device=b.device)
+        return {"b": b, "t": t, "z": states["z"][b, t].detach(), "h": states["h"][b, t].detach(),
+                "cont": batch["cont"][b, t], "z_hist": states["z"][b, :C].detach(),
+                "a_hist": batch["prev_action"][b, 1:C + 1], "is_first": batch["is_first"][b, :C + 1],
+                "kv": [(k[b, :, :C].detach(), v[b, :, :C].detach()) for k, v in states["kv"]]}
+
+    def imagine(self, start, cache=True):
+        """Roll the TSSM forward `horizon` steps from the starts with actor actions, one token per step.
+
+        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s + 1]). Step i
+        appends [z, a] at position t + i and reads h_{t+i+1} from its output. With `cache` the keys and values of
+        the context (from the training pass) and of earlier imagined tokens are kept; without it the whole
+        sequence is recomputed every step (the reference's way); both give the same states.
+        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
+        tssm, H = self.wm.tssm, self.args.horizon
+        K, C = start["z_hist"].shape[:2]
+        dev = start["z"].device
+        episode = start["is_first"].cumsum(1)  # (K, C + 1)
+        same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) same episode as the start
+        key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # the real history
+        layers = start["kv"]  # the context's keys and values from the training pass
+        if not cache:
+            context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d)
+            ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), episode_mask(start["is_first"][:, :C])
+        h, z, tokens = start["h"], start["z"], []
+        feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
+        for i in range(H):
+            dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
+            action = dist.sample() if self.discrete else dist.rsample()  # rsample: dynamics backprop
+            logp = dist.log_prob(action)
+            tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at position t + i
+            new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C),  # imagined queries' keys:
+                                  torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril().expand(K, 1, -1, -1)],
+                                 3)  # the history, then the imagined tokens causally
+            new_pos = start["t"][:, None] + torch.arange(i + 1, device=dev)
+            if cache:
+                out, layers = tssm.transformer(tokens[-1], new_pos[:, -1:], new_rows[:, :, -1:], layers)
+            else:
+                top = torch.cat([ctx_mask, torch.zeros(K, 1, C, i + 1, dtype=torch.bool, device=dev)], 3)
+                out, _ = tssm.transformer(torch.cat([context] + tokens, 1), torch.cat([ctx_pos, new_pos], 1),
+                                          torch.cat([top, new_rows], 2))
+            h = out[:, -1]
+            z = tssm.sample(tssm.prior_net(h))
+            feats.append(torch.cat([h, z], -1))
+            actions.append(action)
+            logps.append(logp)
+            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one-sample estimate
+        return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+
+    def behaviour_loss(self, start):
+        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
+        a = self.args
+        with frozen(self.wm):
+            feats, actions, logp, ent = self.imagine(start)
+            reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, K)
+            discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, K)
+            value = self.target_critic(feats).squeeze(-1)  # v(s_0 .. s_H): (H+1, K)
+            returns = lambda_return(reward, value, discount, a.lambda_)  # (H, K)
+            weight = torch.cumprod(torch.cat([start["cont"][None], discount[:-1]]), 0).detach()
+            if self.discrete:  # REINFORCE with the target critic as baseline
+                objective = logp * (returns - value[:-1]).detach()
+            else:  # dynamics backpropagation through the transformer
+                objective = returns
+            actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
+        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
+        metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+                   "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
+        return actor_loss, critic_loss, metrics
+
+    def update(self, batch, rng):
+        """One training step: world model on the batch, then actor and critic from K imagined starts."""
+        loss, metrics, states = self.world_model_loss(batch)
+        self._step("model", loss, self.wm)
+        actor_loss, critic_loss, behaviour = self.behaviour_loss(self.start_states(states, batch, rng))
+        self._step("actor", actor_loss, self.actor)
+        self._step("critic", critic_loss, self.critic)
+        metrics.update(behaviour)
+        if self.updates % self.args.target_every == 0:
+            self.target_critic.load_state_dict(self.critic.state_dict())
+        self.updates += 1
+        return metrics
+
+    def initial_state(self, device):
+        """The acting state: the episode's real [z_s, a_s] so far (1, n, z_dim + A) (none yet)."""
+        return torch.zeros(1, 0, self.wm.tssm.z_dim + self.act_dim, device=device)
+
+    @torch.no_grad()
+    def act(self, obs, history, explore):
+        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t
+        (1, A) and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
+        tssm = self.wm.tssm
+        z = tssm.sample(tssm.post_net(self.wm.encoder(obs)), mode=not explore)
+        h = self.history_state(history)
+        feat = torch.cat([h, z], -1)
+        action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        return action, torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)[:, -(self.args.seq_len - 1):]
+
+    def history_state(self, history):
+        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n = 0."""
+        n = history.shape[1]
+        if n == 0:
+            return torch.zeros(1, self.args.deter, device=history.device)
+        causal = torch.ones(n, n, dtype=torch.bool, device=history.device).tril()[None, None]
+        pos = torch.arange(n, device=history.device)[None]
+        return self.wm.tssm.transformer(self.wm.tssm.token(history), pos, causal)[0][:, -1]
+
+
+# ------------------------------------------------- data -------------------------------------------------------
+class Replay:
+    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows sampled uniformly."""
+
+    def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
+        self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
+                     "prev_action": np.zeros((capacity, act_dim), np.float32),
+                     "reward": np.zeros(capacity, np.float32), "cont": np.zeros(capacity, np.float32),
+                     "is_first": np.zeros(capacity, np.float32)}
+        self.size = 0
+
+    def add(self, obs, prev_action, reward, cont, is_first):
+        if self.size == len(self.data["obs"]):
+            raise RuntimeError("replay is full")
+        for k, v in zip(self.data, (obs, prev_action, reward, cont, is_first)):
+            self.data[k][self.size] = v
+        self.size += 1
+
+    def sample(self, batch_size, seq_len, rng, device):
+        starts = rng.integers(0, self.size - seq_len + 1, batch_size)
+        idx = starts[:, None] + np.arange(seq_len)  # (B, T)
+        return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
+
+    def state_dict(self):
+        return {k: torch.from_numpy(v[:self.size].copy()) for k, v in self.data.items()}
+
+    def load_state_dict(self, state):
+        self.size = len(state["obs"])
+        for k, v in state.items():
+            self.data[k][:self.size] = v.numpy()
+
+
+def to_env_action(action, space):
+    """Agent action (one-hot, or in [-1, 1]) -> the env's action."""
+    action = action.squeeze(0).cpu().numpy()
+    if isinstance(space, gym.spaces.Discrete):
+        return int(action.argmax())
+    return (space.low + (action + 1) / 2 * (space.high - space.low)).astype(space.dtype)
+
+
+def from_env_action(action, space):
+    """The env's action -> the agent's encoding (for the random prefill)."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.eye(space.n, dtype=np.float32)[int(action)]
+    return (2 * (action - space.low) / (space.high - space.low) - 1).astype(np.float32)
+
+
+def as_obs(obs):
+    """Images stay uint8; vectors (often float64 from MuJoCo) become float32."""
+    return obs if obs.dtype == np.uint8 else obs.astype(np.float32)
+
+
+def env_kwargs(args):
+    return {"num_balls": args.num_balls} if args.env_id == "HiddenOrderBalls-v0" else {}
+
+
+def evaluate(agent, env, episodes, device, seed):
+    """Mode actions; returns mean return and success rate (info['success'] when the env reports it)."""
+    returns, successes = [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed + i)
+        state, total, done = agent.initial_state(device), 0.0, False
+        while not done:
+            action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+            obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+            total, done = total + r, terminated or truncated
+        returns.append(total)
+        successes.append(float(info.get("success", False)))
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
+@torch.no_grad()
+def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
+    """Run one evaluation episode; encode the first `context` frames (posterior), then predict the rest open loop
+    (prior modes fed back as tokens, the episode's real actions). Returns real and predicted observations."""
+    obs, _ = env.reset(seed=seed)
+    obs = as_obs(obs)
+    frames, actions, state = [obs], [], agent.initial_state(device)
+    for _ in range(steps - 1):
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+        obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
+        obs = as_obs(obs)
+        frames.append(obs)
+        actions.append(action)
+        if terminated or truncated:
+            break
+    wm, real = agent.wm, np.stack(frames)
+    history, preds = agent.initial_state(device), []
+    for t in range(len(real)):
+        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])
+        if t < context:  # observed: the myopic posterior
+            z = wm.tssm.sample(wm.tssm.post_net(wm.encoder(torch.as_tensor(real[t:t + 1], device=device))), True)
+        else:  # imagined: the prior's mode
+            z = wm.tssm.sample(wm.tssm.prior_net(h), mode=True)
+        preds.append(wm.decoder(torch.cat([h, z], -1))[0].cpu().numpy())
+        if t < len(actions):
+            history = torch.cat([history, torch.cat([z, actions[t]], -1)[:, None]], 1)
+    pred = np.stack(preds)
+    if real.dtype == np.uint8:
+        pred = np.clip((pred + 0.5) * 255, 0, 255).astype(np.uint8)
+    return real, pred
+
+
+def save_open_loop_figure(real, pred, path, context=5, title=""):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if real.ndim == 4:  # images: a row of real frames over a row of model frames
+        n = min(len(real), 15)
+        fig, axes = plt.subplots(2, n, figsize=(1.1 * n, 2.6), squeeze=False)
+        for t in range(n):
+            for row, frames in enumerate((real, pred)):
+                axes[row, t].imshow(frames[t].transpose(1, 2, 0), interpolation="nearest")
+                axes[row, t].set_xticks([])
+                axes[row, t].set_yticks([])
+            axes[0, t].set_title(f"t={t}" + (" obs" if t < context else ""), fontsize=6)
+        axes[0, 0].set_ylabel("real", fontsize=7)
+        axes[1, 0].set_ylabel("model", fontsize=7)
+    else:  # vectors: each dimension over time
+        fig, axes = plt.subplots(1, real.shape[1], figsize=(2.5 * real.shape[1], 2.2), squeeze=False)
+        for d in range(real.shape[1]):
+            axes[0, d].plot(real[:, d], "k", label="real")
+            axes[0, d].plot(pred[:, d], "r--", label="model")
+            axes[0, d].axvline(context - 0.5, color="grey", lw=0.5)
+            axes[0, d].set_title(f"obs[{d}]", fontsize=8)
+        axes[0, 0].legend(fontsize=6)
+    fig.suptitle(title or f"first {context} frames observed, the rest imagined open loop", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ------------------------------------------------- logging and checkpoints ------------------------------------
+CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
+              "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
+              "actor_entropy", "imag_return"]
+
+
+def save_checkpoint(path, agent, replay, counters, rng):
+    state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
+             "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
+             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash never leaves a half-written checkpoint
+
+
+def load_checkpoint(path, agent, replay, rng):
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    agent.load_state_dict(state["agent"])
+    for k, o in agent.opts.items():
+        o.load_state_dict(state["opts"][k])
+    replay.load_state_dict(state["replay"])
+    rng.bit_generator.state = state["rng"]["numpy"]
+    torch.set_rng_state(state["rng"]["torch"])
+    random.setstate(state["rng"]["python"])
+    agent.updates = state["counters"]["updates"]
+    return state["counters"]
+
+
+# ------------------------------------------------- main -------------------------------------------------------
+def main(args):
+    validate(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
+    eval_env = envs.make_env(args.env_id, **env_kwargs(args))
+    space = env.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    act_dim = space.n if discrete else int(np.prod(space.shape))
+    obs_shape = env.observation_space.shape
+    agent = TransDreamer(obs_shape, act_dim, discrete, args).to(device)
+    replay = Replay(2 * args.total_steps + 2, obs_shape, as_obs(env.observation_space.sample()).dtype, act_dim)
+
+    run_dir = args.run_dir or f"runs/transdreamer__{args.env_id}__{args.seed}__{int(time.time())}"
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+    counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
+    if args.resume:
+        counters = load_checkpoint(args.resume, agent, replay, rng)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(run_dir)
+    csv_path = os.path.join(run_dir, "metrics.csv")
+    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends its rows
+    log = csv.DictWriter(csv_file, CSV_FIELDS)
+    if csv_file.tell() == 0:
+        log.writeheader()
+
+    obs, _ = env.reset(seed=args.seed + counters["step"])
+    replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
+    state = agent.initial_state(device)
+    start, wall0, step0 = time.time(), counters["wall"], counters["step"]
+    ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
+    final = {}
+    for step in range(counters["step"] + 1, args.total_steps + 1):
+        obs = as_obs(obs)
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
+        if replay.size < args.prefill:  # random prefill (the history holds the executed action)
+            action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
+            state[:, -1, -act_dim:] = action
+        obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
+        replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
+        ep_return += reward
+        if terminated or truncated:
+            counters["episodes"] += 1
+            recent_returns.append(ep_return)
+            writer.add_scalar("charts/episodic_return", ep_return, step)
+            obs, _ = env.reset()
+            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
+            state, ep_return = agent.initial_state(device), 0.0
+
+        if replay.size >= args.prefill and step % args.train_every == 0:
+            for _ in range(args.pretrain if agent.updates == 0 else 1):
+                metrics = agent.update(replay.sample(args.batch_size, args.seq_len, rng, device), rng)
+        wall = wall0 + time.time() - start
+        if step % args.eval_every == 0 or step == args.total_steps:
+            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)
+            pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
+            writer.add_scalar("charts/eval_return", eval_return, step)
+            writer.add_scalar("charts/eval_success", eval_success, step)
+            final = dict(pending_eval, step=step, wall_min=wall / 60)
+        if step % args.log_every == 0 or step == args.total_steps:
+            sps = (step - step0) / max(time.time() - start, 1e-9)
+            row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
+                   "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
+                   "train_return": np.mean(recent_returns) if recent_returns else "", **pending_eval,
+                   **{k: round(v, 5) for k, v in metrics.items()}}
+            log.writerow(row)
+            csv_file.flush()
+            for k, v in metrics.items():
+                writer.add_scalar(f"losses/{k}", v, step)
+            writer.add_scalar("charts/SPS", sps, step)
+            print(f"step {step} | updates {agent.updates} | return {row['train_return'] or float('nan'):.2f} | "
+                  + " | ".join(f"{k} {v:.2f}" for k, v in pending_eval.items())
+                  + (f" | model {metrics['model_loss']:.2f}" if metrics else "") + f" | {sps:.0f} steps/s",
+                  flush=True)
+            recent_returns, pending_eval = [], {}
+        if step % args.checkpoint_every == 0 or step == args.total_steps:
+            counters.update(step=step, updates=agent.updates, wall=wall)
+            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), agent, replay, counters, rng)
+    if args.save_figures:
+        real, pred = open_loop_prediction(agent, eval_env, device, seed=20_000)
+        save_open_loop_figure(real, pred, os.path.join(run_dir, "open_loop.png"))
+    writer.close()
+    csv_file.close()
+    return dict(final, updates=agent.updates, run_dir=run_dir, **metrics)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Args):
+        flag = "--" + field.name.rstrip("_").replace("_", "-")
+        if field.type is bool or field.type == "bool":
+            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+            parser.add_argument(flag, dest=field.name, type=kind, default=field.default)
+    args = Args(**vars(parser.parse_args(argv)))
+    try:
+        validate(args)
+    except ValueError as e:
+        parser.error(str(e))
+    return args
+
+
+if __name__ == "__main__":
+    main(parse_args())
