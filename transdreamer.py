@@ -26,7 +26,8 @@ Implementation details:
  7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
     REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic.
  8. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's output over them
-    (recomputed each step, positions 0..); actions are sampled in training and the mode is used in evaluation.
+    (recomputed each step, positions 0..); z_t is sampled from the posterior as in training; actions are sampled
+    in training and the mode is used in evaluation.
 
 Deviations from the paper and the reference code (all for a 2-core CPU):
  - Small networks (2 blocks of 128-d, 4 heads, 16 x 16 latents, CNN depth 16 on 16x16 images, windows 16 x 32)
@@ -487,7 +488,7 @@ class TransDreamer(nn.Module):
         """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t
         (1, A) and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
         tssm = self.wm.tssm
-        z = tssm.sample(tssm.post_net(self.wm.encoder(obs)), mode=not explore)
+        z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training (also in evaluation)
         h = self.history_state(history)
         feat = torch.cat([h, z], -1)
         action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)

@@ -29,12 +29,13 @@ def main():
              "goal": ["--dataset", "four_rooms", "--task", "goal", "--strategy", "uniform"]}[task]
     args = tt.parse_args(flags + ["--run-dir", f"runs/bench_tt_{task}"] + sys.argv[2:])
     out = tt.main(args)
+    decoding = f"beam {args.beam_width}" if args.decode == "beam" else f"sampled after a {args.cdf_act} top-p cut"
     print("| policy | mean return | " + ("crash rate |" if task == "imitation" else "success rate |"))
     print("| --- | --- | --- |")
     if task == "imitation":
         returns, crashed = envs.car_following_protocol(lambda o: envs.idm_action(o, 0.4))
         print(f"| demonstrator (IDM headway 0.4, no noise) | {np.mean(returns):.1f} | {np.mean(crashed):.2f} |")
-        print(f"| Trajectory Transformer, imitation (beam {args.beam_width}) | {out['eval_return']:.1f} | "
+        print(f"| Trajectory Transformer, imitation ({decoding}) | {out['eval_return']:.1f} | "
               f"{1 - out['eval_success']:.2f} |")
     else:
         episodes = envs.split_episodes(envs.four_rooms_dataset(args.dataset_steps, args.seed))
@@ -50,7 +51,7 @@ def main():
                 done = terminated or truncated
             wins.append(terminated)
         print(f"| random policy | {np.mean(wins):.2f} | {np.mean(wins):.2f} |")
-        print(f"| Trajectory Transformer, goal-conditioned (beam {args.beam_width}) | {out['eval_return']:.2f} | "
+        print(f"| Trajectory Transformer, goal-conditioned ({decoding}) | {out['eval_return']:.2f} | "
               f"{out['eval_success']:.2f} |")
     print(f"planning: {out['eval_seconds'] / out['eval_steps'] * 1000:.1f} ms per environment step")
 

@@ -273,6 +273,7 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     actions = []
     for agent in agents:
         history = agent.initial_state("cpu")
+        torch.manual_seed(5)  # the posterior is sampled
         for _ in range(3):
             action, history = agent.act(obs, history, explore=False)
         actions.append(action)
