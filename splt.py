@@ -72,7 +72,7 @@ class Args:
     n_embd: int = 64  # embedding width
     dropout: float = 0.1  # dropout in attention and MLPs
     batch_size: int = 64  # windows per update
-    train_steps: int = 5_000  # updates (the offline equivalent of --total-steps)
+    train_steps: int = 15_000  # updates (the offline equivalent of --total-steps)
     lr: float = 3e-4  # peak learning rate
     warmup: int = 200  # linear warm-up updates, then cosine decay to 10%
     weight_decay: float = 0.1  # on matrices only

@@ -1,13 +1,14 @@
 """SPLT on CarFollowing-v0: robust (min), optimistic (max) and mean plan choice, beside TT and the best IDM driver.
 
-    python benchmarks/splt_car_following.py [--skip-tt] [extra splt.py flags]
+    python benchmarks/splt_car_following.py [--skip-tt] [--checkpoint PATH] [extra splt.py flags]
 
 Trains splt.py once on car_following_dataset(100_000) (IDM drivers with headway ~ U(0, 7)), then evaluates the
 same model on the planners' protocol (100 episodes, episode i seeded with i, the lead stops iff i is even) with
 each way of aggregating over world codes. Also trains the Trajectory Transformer on the same data (unless
 --skip-tt), times the cached planner against one that recomputes both decoders for every token, and writes
-docs/splt_car_following.png (gap to the lead over time in a stop and a go episode, min vs max) and
-docs/splt_car_following.csv (the table).
+docs/splt_car_following.png (gap to the lead over time in a stop episode where the optimistic choice crashes,
+if any, and in a go episode, min vs max) and docs/splt_car_following.csv (the table). `--checkpoint PATH`
+evaluates a trained run's checkpoint instead of training (its training throughput is then not printed).
 """
 
 import copy
@@ -83,16 +84,25 @@ def episode_trace(planner, seed, lead_stops):
 
 def main():
     argv = [a for a in sys.argv[1:] if a != "--skip-tt"]
-    args = splt.parse_args(["--run-dir", "runs/bench_splt_car_following"] + argv)
-    out = splt.main(args)
-    model, _ = splt.load_model(os.path.join(out["run_dir"], "checkpoint.pt"))
+    checkpoint = argv.pop(argv.index("--checkpoint") + 1) if "--checkpoint" in argv else None
+    argv = [a for a in argv if a != "--checkpoint"]
+    if checkpoint:
+        model, args = splt.load_model(checkpoint)
+        args, out = splt.parse_args([f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()] + argv), None
+        if args.threads:
+            torch.set_num_threads(args.threads)
+    else:
+        args = splt.parse_args(["--run-dir", "runs/bench_splt_car_following"] + argv)
+        out = splt.main(args)
+        model, _ = splt.load_model(os.path.join(out["run_dir"], "checkpoint.pt"))
     space = envs.CarFollowing().action_space
-    rows = []
+    rows, crashes = [], {}
     for agg in ("min", "max", "mean"):
         a = copy.copy(args)
         a.aggregate = agg
-        returns, crashed, _ = splt.evaluate(splt.Planner(model, a, space), "CarFollowing-v0", args.eval_episodes)
-        rows.append((f"SPLT, {agg} over world codes", np.mean(returns), np.mean(crashed)))
+        returns, crashes[agg], _ = splt.evaluate(splt.Planner(model, a, space), "CarFollowing-v0",
+                                                 args.eval_episodes)
+        rows.append((f"SPLT, {agg} over world codes", np.mean(returns), np.mean(crashes[agg])))
     data = envs.car_following_dataset(args.dataset_steps, args.seed)
     episodes = envs.split_episodes(data)
     rows.insert(0, ("dataset episodes (IDM, headway ~ U(0, 7))", np.mean([ep["rewards"].sum() for ep in episodes]),
@@ -122,8 +132,9 @@ def main():
     print(f"planning ({2 ** (args.n_world + args.n_policy)} candidates, horizon {args.horizon}, context "
           f"{args.context}): cached {cached * 1000:.1f} ms per step, recompute {recompute * 1000:.1f} ms per step "
           f"(x{recompute / cached:.1f}), {torch.get_num_threads()} torch threads")
-    print(f"training: {out['steps_per_s']:.1f} updates per second at batch {args.batch_size} "
-          f"({1 / out['steps_per_s']:.3f} s per update)")
+    if out:
+        print(f"training: {out['steps_per_s']:.1f} updates per second at batch {args.batch_size} "
+              f"({1 / out['steps_per_s']:.3f} s per update)")
 
     import matplotlib
 
@@ -131,7 +142,8 @@ def main():
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
-    for ax, (seed, stops) in zip(axes, [(0, True), (1, False)]):
+    stop = next((i for i in range(0, args.eval_episodes, 2) if crashes["max"][i] and not crashes["min"][i]), 0)
+    for ax, (seed, stops) in zip(axes, [(stop, True), (1, False)]):
         for agg, colour in (("min", "tab:blue"), ("max", "tab:red")):
             a = copy.copy(args)
             a.aggregate = agg

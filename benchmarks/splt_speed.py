@@ -1,0 +1,65 @@
+"""SPLT speed: seconds per training update and milliseconds per planning step, default and paper sizes.
+
+    python benchmarks/splt_speed.py [--threads 0]
+
+Untrained weights (speed does not depend on them), CarFollowing-v0 data. Planning: all 32 candidates (2 world
+bits, 3 policy bits), horizon 5, 5 context transitions, cached (`splt.Planner`) and recomputing both decoders for
+every token (the reference's way, `RecomputePlanner` from splt_car_following.py), in the same run.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from splt_car_following import RecomputePlanner, time_planner  # noqa: E402
+
+import envs  # noqa: E402
+import splt  # noqa: E402
+
+SIZES = {"default (2 x 64-d, batch 64)": {},
+         "paper (4 x 128-d, 8 heads, batch 256)": dict(n_layer=4, n_embd=128, n_head=8, batch_size=256)}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, default=0)
+    flags = parser.parse_args()
+    if flags.threads:
+        torch.set_num_threads(flags.threads)
+    data = envs.car_following_dataset(20_000, seed=0)
+    print(f"| size | training update (s) | planning, cached (ms) | planning, recomputed (ms) |  "
+          f"({torch.get_num_threads()} torch threads)")
+    print("| --- | --- | --- | --- |")
+    for name, kw in SIZES.items():
+        args = splt.Args(**kw)
+        windows = splt.Windows(data, args.gamma, args.window)
+        torch.manual_seed(0)
+        model = splt.SPLT(4, 1, splt.dataset_stats(windows.episodes), args)
+        opt, rng = splt.make_optimizer(model, args), np.random.default_rng(0)
+
+        def update():
+            batch, valid = windows.sample(args.batch_size, rng)
+            loss, _ = splt.batch_loss(model, batch, valid, args)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        update()
+        t0 = time.perf_counter()
+        for _ in range(5):
+            update()
+        train_s = (time.perf_counter() - t0) / 5
+        model.eval()
+        space = envs.CarFollowing().action_space
+        cached = time_planner(splt.Planner(model, args, space), 100)
+        recompute = time_planner(RecomputePlanner(model, args, space), 100)
+        print(f"| {name} | {train_s:.3f} | {cached * 1000:.1f} | {recompute * 1000:.1f} (x{recompute / cached:.1f}) |")
+
+
+if __name__ == "__main__":
+    main()
