@@ -21,7 +21,10 @@ Implementation details:
  6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context` transitions.
     Training windows are `context + horizon` transitions, so a plan never runs past the positions it learned.
  7. Decoding is batched over beams with a key-value cache: each new token costs one position, not a recompute.
-    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token by token.
+    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token by token;
+      `--decode sample` instead samples the action tokens after the inverse top-p cut (for goal reaching from
+      data that are half random walks, where the most likely action is wrong often enough to trap a
+      deterministic policy).
     - goal reaching: the goal's state tokens (own embedding and positions) are placed before the trajectory.
     - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample the action
       tokens after an inverse top-p cut (drop the least likely bins holding 60% of the mass), take reward and value
