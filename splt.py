@@ -445,9 +445,8 @@ class Planner:
         act_hist = torch.stack([h[1] for h in hist]) if hist else obs_t.new_zeros(0, self.model.act_dim)
         scores, actions, states = self.rollout(obs_hist, act_hist, obs_t)
         i = robust_choice(scores, a.aggregate)
-        j = int(scores[i].argmin()) if a.aggregate in ("min", "mean") else int(scores[i].argmax())
-        self.last_scores, self.last_plan = scores, (actions, states, i * len(self.world_codes) + j)
-        action = actions[i * len(self.world_codes) + j, 0]  # the world code only picks which plan is shown
+        self.last_scores, self.last_plan = scores, (actions, states)
+        action = actions[i * len(self.world_codes), 0]  # the first action depends on the policy code only
         if self.space is not None:
             action = action.clamp(torch.as_tensor(self.space.low, device=self.device),
                                   torch.as_tensor(self.space.high, device=self.device))

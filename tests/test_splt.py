@@ -159,7 +159,7 @@ def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
         action = planner(obs)
         assert action.shape == (1,) and action.dtype == np.float32 and space.contains(action)
         obs, *_ = env.step(action)
-    actions, states, _ = planner.last_plan
+    actions, states = planner.last_plan
     assert planner.last_scores.shape == (8, 4) and actions.shape == (32, 3, 1) and states.shape == (32, 4, 4)
     # Recompute: teacher-force both decoders over context + plan with each candidate's latent, no cache.
     hist = planner.history[-4:-1]  # the context the last call used
@@ -172,6 +172,8 @@ def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
     torch.testing.assert_close(act_pred, actions, atol=1e-5, rtol=1e-5)
     diff = model.world_out(hw[:, 1::2])[0][:, 3:] * model.diff_std + model.diff_mean
     torch.testing.assert_close(obs_seq[:, 3:-1] + diff, states[:, 1:], atol=1e-4, rtol=1e-5)
+    # the first action comes from the policy decoder before any world prediction: one per policy code
+    torch.testing.assert_close(actions[:, 0].view(8, 4, 1), actions[::4, 0][:, None].expand(8, 4, 1))
     # the executed action is the chosen candidate's first action (clipped to the action space)
     i = splt.robust_choice(planner.last_scores, "min")
     assert planner.history[-1][1].item() == pytest.approx(float(actions[i * 4, 0].clamp(-1, 1)), abs=1e-6)
