@@ -10,7 +10,8 @@ Implementation details:
  1. Replay stores one row per env step: observation x_t, the action a_{t-1} that led to it, the reward r_t
     received on arriving, the continuation flag c_t (0 after a termination) and is_first_t. Windows of T steps are
     sampled uniformly from the whole stream; at rows with is_first the recurrent state is reset to zeros.
- 2. Encoder: a CNN for uint8 images (scaled to [-0.5, 0.5], padded to a multiple of 8) or an MLP for vectors.
+ 2. Encoder: a CNN for uint8 images (scaled to [0, 1], padded to a multiple of 8, bias-free convs, LayerNorm on the
+    output) or an MLP for vectors.
  3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z is 32 variables
     of 32 classes sampled with straight-through gradients, or (DreamerV1) a diagonal Gaussian, std = softplus + 0.1.
  4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
@@ -27,6 +28,11 @@ Implementation details:
     used in evaluation. `--planner cem` replaces the actor with PlaNet's CEM over the model's predicted rewards.
 
 Deviations from the paper and the reference code (all for a 2-core CPU):
+ - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
+   LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
+   encoder maps every frame to nearly the same embedding (posterior logits vary ~0.005 across frames), the
+   straight-through samples carry no information and the model predicts the mean frame for thousands
+   of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
  - Small networks by default (GRU 128, MLPs 2 x 128, 16 x 16 categorical latents, CNN depth 16 on 16x16 images,
    windows of 16 x 32) instead of 600-1024 units, 32 x 32 latents, 64x64 images and 16 x 50 windows; the paper's
    sizes are flags away (`--deter 600 --hidden 400 --stoch 32 --classes 32 --seq-len 50`).
@@ -152,24 +158,27 @@ class Encoder(nn.Module):
         if self.image:
             c, h, w = obs_shape
             self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
-            self.net = nn.Sequential(
-                nn.Conv2d(c, depth, 4, 2, 1), nn.ELU(),  # (B, d, H/2, W/2)
-                nn.Conv2d(depth, 2 * depth, 4, 2, 1), nn.ELU(),  # (B, 2d, H/4, W/4)
-                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1), nn.ELU(), nn.Flatten())  # (B, 4d * H/8 * W/8)
             self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
+            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the final LayerNorm
+            # scales up what the few sprite pixels change instead of a constant that would swamp them.
+            self.net = nn.Sequential(
+                nn.Conv2d(c, depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, d, H/2, W/2)
+                nn.Conv2d(depth, 2 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 2d, H/4, W/4)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(), nn.Flatten(),  # (B, 4d*H/8*W/8)
+                nn.LayerNorm(self.out_dim))
         else:
             self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
             self.out_dim = hidden
 
     def forward(self, x):
         if self.image:
-            x = F.pad(x.float() / 255.0 - 0.5, (0, self.pad[1], 0, self.pad[0]))
+            x = F.pad(x.float() / 255.0, (0, self.pad[1], 0, self.pad[0]))  # pixels in [0, 1]
         return self.net(x)
 
 
 class Decoder(nn.Module):
     """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
-    (in [-0.5, 0.5] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of
+    (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of
     transposed convolutions; the linear layer puts features on the grid directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
@@ -379,7 +388,7 @@ class Dreamer(nn.Module):
         embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
         states = wm.rssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
-        target = obs.float() / 255.0 - 0.5 if obs.dtype == torch.uint8 else obs
+        target = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs
         recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
@@ -590,7 +599,7 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
         prev = actions[t] if t < len(actions) else prev
     pred = np.stack(preds)
     if real.dtype == np.uint8:
-        pred = np.clip((pred + 0.5) * 255, 0, 255).astype(np.uint8)
+        pred = np.clip(pred * 255, 0, 255).astype(np.uint8)
     return real, pred
 
 

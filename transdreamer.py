@@ -30,6 +30,11 @@ Implementation details:
     in training and the mode is used in evaluation.
 
 Deviations from the paper and the reference code (all for a 2-core CPU):
+ - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
+   LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
+   encoder maps every frame to nearly the same embedding (posterior logits vary ~0.005 across frames), the
+   straight-through samples carry no information and the model predicts the mean frame for thousands
+   of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
  - Small networks (2 blocks of 128-d, 4 heads, 16 x 16 latents, CNN depth 16 on 16x16 images, windows 16 x 32)
    instead of 6 blocks of 600-d, 32 x 32 latents, 64x64 images and 50 x 50 windows.
  - h is the last block's output (the reference concatenates every block's output); learned positions instead of
@@ -154,24 +159,27 @@ class Encoder(nn.Module):
         if self.image:
             c, h, w = obs_shape
             self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
-            self.net = nn.Sequential(
-                nn.Conv2d(c, depth, 4, 2, 1), nn.ELU(),  # (B, d, H/2, W/2)
-                nn.Conv2d(depth, 2 * depth, 4, 2, 1), nn.ELU(),  # (B, 2d, H/4, W/4)
-                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1), nn.ELU(), nn.Flatten())  # (B, 4d * H/8 * W/8)
             self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
+            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the final LayerNorm
+            # scales up what the few sprite pixels change instead of a constant that would swamp them.
+            self.net = nn.Sequential(
+                nn.Conv2d(c, depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, d, H/2, W/2)
+                nn.Conv2d(depth, 2 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 2d, H/4, W/4)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(), nn.Flatten(),  # (B, 4d*H/8*W/8)
+                nn.LayerNorm(self.out_dim))
         else:
             self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
             self.out_dim = hidden
 
     def forward(self, x):
         if self.image:
-            x = F.pad(x.float() / 255.0 - 0.5, (0, self.pad[1], 0, self.pad[0]))
+            x = F.pad(x.float() / 255.0, (0, self.pad[1], 0, self.pad[0]))  # pixels in [0, 1]
         return self.net(x)
 
 
 class Decoder(nn.Module):
     """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
-    (in [-0.5, 0.5] units); vectors: an MLP."""
+    (in [0, 1] units); vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -380,7 +388,7 @@ class TransDreamer(nn.Module):
         embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
         states = wm.tssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
-        target = obs.float() / 255.0 - 0.5 if obs.dtype == torch.uint8 else obs
+        target = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs
         recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
@@ -603,7 +611,7 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
             history = torch.cat([history, torch.cat([z, actions[t]], -1)[:, None]], 1)
     pred = np.stack(preds)
     if real.dtype == np.uint8:
-        pred = np.clip((pred + 0.5) * 255, 0, 255).astype(np.uint8)
+        pred = np.clip(pred * 255, 0, 255).astype(np.uint8)
     return real, pred
 
 

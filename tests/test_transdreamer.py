@@ -198,12 +198,18 @@ def test_imagination_starts_from_the_training_states():
 
 def test_world_model_overfits_a_fixed_batch():
     agent, batch = _agent_and_batch(model_lr=3e-3, kl_free=0.0)
-    losses = []
-    for _ in range(60):
-        loss, _, _ = agent.world_model_loss(batch)
+    x = batch["obs"].float() / 255.0
+    # predicting the batch's mean frame ignores the 2x2-pixel sprites; the model must do far better than that
+    mean_frame = (0.5 * (x - x.mean((0, 1))).pow(2).flatten(2).sum(-1)).mean().item()
+    losses, recon = [], []
+    for _ in range(100):
+        loss, metrics, _ = agent.world_model_loss(batch)
         agent._step("model", loss, agent.wm)
         losses.append(loss.item())
-    assert np.isfinite(losses).all() and losses[-1] < losses[0] / 4
+        recon.append(metrics["recon_loss"])
+    assert np.isfinite(losses).all()
+    assert losses[-1] < losses[0] / 4  # the loss falls by at least 4x in 100 steps
+    assert recon[-1] < mean_frame / 2  # and the sprites are reconstructed, not only the background
 
 
 @pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
