@@ -571,16 +571,20 @@ def evaluate(agent, env, episodes, device, seed):
 
 
 @torch.no_grad()
-def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
-    """Run one evaluation episode; filter the first `context` frames, then predict the rest open loop (prior
-    only, the episode's real actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
+def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
+    same episode); filter the first `context` frames, then predict the rest open loop (prior only, the episode's
+    real actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
     obs, _ = env.reset(seed=seed)
     obs = as_obs(obs)
     frames, actions = [obs], []
     state = agent.initial_state(device)
-    for _ in range(steps - 1):
-        action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        state = (h, z, action)
+    for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
+        if plan is None:
+            action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+            state = (h, z, action)
+        else:
+            action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
         obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
         obs = as_obs(obs)
         frames.append(obs)

@@ -584,14 +584,18 @@ def evaluate(agent, env, episodes, device, seed):
 
 
 @torch.no_grad()
-def open_loop_prediction(agent, env, device, seed, context=5, steps=30):
-    """Run one evaluation episode; encode the first `context` frames (posterior), then predict the rest open loop
-    (prior modes fed back as tokens, the episode's real actions). Returns real and predicted observations."""
+def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
+    same episode); encode the first `context` frames (posterior), then predict the rest open loop (prior modes fed
+    back as tokens, the episode's real actions). Returns real and predicted observations."""
     obs, _ = env.reset(seed=seed)
     obs = as_obs(obs)
     frames, actions, state = [obs], [], agent.initial_state(device)
-    for _ in range(steps - 1):
-        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+    for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
+        if plan is None:
+            action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+        else:
+            action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
         obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
         obs = as_obs(obs)
         frames.append(obs)

@@ -2,12 +2,16 @@
 
     python benchmarks/transdreamer_vs_dreamer.py run ALGO TASK [flags]   # ALGO: transdreamer | dreamer
     python benchmarks/transdreamer_vs_dreamer.py plot TASK              # all saved runs of TASK in one figure
+    python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
 TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
 (InvertedPendulum-v5). Each run writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and copies its metrics to
 docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot`
 draws success (or return) against steps and minutes for every saved run and prints the final table. Extra flags
-go to the algorithm's script (e.g. --seed 1 --total-steps 20000 --threads 1).
+go to the algorithm's script (e.g. --seed 1 --total-steps 20000 --threads 1). `frames` loads both runs' final
+checkpoints, walks one HiddenOrderBalls episode with a scripted policy (the wrong ball first, then the hidden
+order) and draws the real frames over each model's open-loop prediction (5 frames observed, the rest imagined
+from the same actions): docs/compare_{task}_frames.png.
 """
 
 import csv
@@ -76,10 +80,75 @@ def plot(task):
     print(f"wrote docs/compare_{task}.png")
 
 
+def scripted_plan(env, seed, steps=40):
+    """Env actions that walk to the second ball of the hidden order first (a wrong guess: every ball reappears),
+    then collect the balls in order: the episode shows what each model remembers."""
+    env.reset(seed=seed)
+    u = env.unwrapped
+    targets = [u.ball_cells[u.order[1]]] + [u.ball_cells[b] for b in u.order]
+    plan = []
+    for target in targets:
+        while len(plan) < steps:
+            (r, c), (tr, tc) = u.agent_cell, target
+            if (r, c) == (tr, tc):
+                break
+            action = 0 if tr < r else 1 if tr > r else 2 if tc < c else 3  # rows first, then columns
+            plan.append(action)
+            _, _, _, _, info = env.step(action)
+            if u.agent_cell != (tr, tc) and (r, c) == u.agent_cell:  # bounced back from a wrong ball
+                break
+    return plan
+
+
+def frames(task, seed=0):
+    import numpy as np
+    import torch
+
+    import dreamer
+    import envs
+    import transdreamer
+
+    rows, plan, episode_seed = [], None, 30_000
+    for name, module, cls in (("Dreamer", dreamer, dreamer.Dreamer), ("TransDreamer", transdreamer,
+                                                                         transdreamer.TransDreamer)):
+        path = f"runs/bench_{name.lower()}_{task}_seed{seed}/checkpoint.pt"
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        args = module.Args(**state["args"])
+        env = envs.make_env(args.env_id, **module.env_kwargs(args))
+        agent = cls(env.observation_space.shape, env.action_space.n, True, args)
+        agent.load_state_dict(state["agent"])
+        agent.eval()
+        plan = plan or scripted_plan(env, episode_seed)
+        real, pred = module.open_loop_prediction(agent, env, "cpu", episode_seed, steps=len(plan) + 1, plan=plan)
+        rows = rows or [("real", real)]
+        rows.append((name, pred))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(len(real), 24)
+    fig, axes = plt.subplots(len(rows), n, figsize=(0.75 * n, 0.85 * len(rows) + 0.4), squeeze=False)
+    for i, (label, images) in enumerate(rows):
+        for t in range(n):
+            axes[i, t].imshow(np.asarray(images[t]).transpose(1, 2, 0), interpolation="nearest")
+            axes[i, t].set_xticks([])
+            axes[i, t].set_yticks([])
+            axes[0, t].set_title(f"{t}" + ("obs" if t < 5 else ""), fontsize=6)
+        axes[i, 0].set_ylabel(label, fontsize=7)
+    fig.suptitle(f"{task}, seed {seed}: frames 0-4 observed, the rest imagined from the real actions", fontsize=8)
+    fig.tight_layout()
+    out = os.path.join(DOCS, f"compare_{task}_frames.png")
+    fig.savefig(out, dpi=120)
+    print(f"wrote {out}: {len(plan)} scripted steps")
+
+
 if __name__ == "__main__":
     if len(sys.argv) >= 4 and sys.argv[1] == "run":
         run(sys.argv[2], sys.argv[3], sys.argv[4:])
     elif len(sys.argv) == 3 and sys.argv[1] == "plot":
         plot(sys.argv[2])
+    elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
+        frames(sys.argv[2], int(sys.argv[3]) if len(sys.argv) == 4 else 0)
     else:
         sys.exit(__doc__)

@@ -298,6 +298,11 @@ def test_open_loop_prediction_shapes():
     env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
     real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=0, context=3, steps=10)
     assert real.shape == pred.shape == (10, 3, 16, 16) and pred.dtype == np.uint8
+    plan = [1, 1, 2, 0, 3, 3]  # given env actions: the real frames are the env's own under that plan
+    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    obs, _ = env.reset(seed=4)
+    expected = [obs] + [env.step(a)[0] for a in plan]
+    assert real.shape == pred.shape == (len(plan) + 1, 3, 16, 16) and np.array_equal(real, np.stack(expected))
 
 
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),

@@ -259,6 +259,17 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
     assert [int(r["step"]) for r in rows] == [80, 160, 240]
 
 
+def test_open_loop_prediction_follows_a_given_plan():
+    agent, _ = _agent_and_batch()
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    plan = [1, 1, 2, 0, 3, 3]
+    real, pred = td.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    obs, _ = env.reset(seed=4)
+    expected = [obs] + [env.step(a)[0] for a in plan]
+    assert real.shape == pred.shape == (len(plan) + 1, 3, 16, 16) and pred.dtype == np.uint8
+    assert np.array_equal(real, np.stack(expected))
+
+
 def test_checkpoint_round_trip_and_resume(tmp_path):
     args = _tiny_main_args(tmp_path, save_figures=True)
     td.main(args)
