@@ -757,7 +757,8 @@ def main(args):
             for k, v in metrics.items():
                 writer.add_scalar(f"losses/{k}", v, step)
             writer.add_scalar("charts/SPS", sps, step)
-            print(f"step {step} | updates {agent.updates} | return {row['train_return'] or float('nan'):.2f} | "
+            mean_return = np.mean(recent_returns) if recent_returns else float("nan")
+            print(f"step {step} | updates {agent.updates} | return {mean_return:.2f} | "
                   + " | ".join(f"{k} {v:.2f}" for k, v in pending_eval.items())
                   + (f" | model {metrics['model_loss']:.2f}" if metrics else "") + f" | {sps:.0f} steps/s",
                   flush=True)

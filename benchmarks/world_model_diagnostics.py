@@ -1,0 +1,70 @@
+"""What a trained Dreamer / TransDreamer world model gets right on HiddenOrderBalls: reward and sprites.
+
+    python benchmarks/world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
+    python benchmarks/world_model_diagnostics.py transdreamer runs/bench_transdreamer_balls2_seed0/checkpoint.pt
+
+From the checkpoint's own replay: 200 training windows that end on a step that paid +3 and 200 that end at random;
+prints the reward head's prediction at the last step of each (posterior features, as in training) and the
+reconstruction loss split into sprite pixels (any non-black pixel) and background; then 5 evaluation episodes with
+the mode action and the fraction of steps on which the agent did not move (a wall, or a wrong ball bounced it back).
+"""
+
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+import dreamer  # noqa: E402
+import envs  # noqa: E402
+import transdreamer  # noqa: E402
+
+
+def main(algo, path, windows=200):
+    module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
+    cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    args = module.Args(**state["args"])
+    env = envs.make_env(args.env_id, **module.env_kwargs(args))
+    agent = cls(env.observation_space.shape, env.action_space.n, True, args)
+    agent.load_state_dict(state["agent"])
+    agent.eval()
+    replay, T = state["replay"], args.seq_len
+    paid = np.nonzero(replay["reward"].numpy() > 0)[0]
+    paid = paid[paid >= T][-windows:]
+    random_ends = np.random.default_rng(0).integers(T, len(replay["obs"]), windows)
+    torch.manual_seed(0)
+    for name, ends in (("steps that paid +3", paid), ("random steps", random_ends)):
+        idx = (ends - T + 1)[:, None] + np.arange(T)  # (N, T) windows ending at `ends`
+        batch = {k: v[idx] for k, v in replay.items()}
+        with torch.no_grad():
+            _, _, states = agent.world_model_loss(batch)
+            feat = torch.cat([states["h"], states["z"]], -1)
+            reward = agent.wm.reward(feat[:, -1]).squeeze(-1)
+            x = batch["obs"].float() / 255.0
+            err = 0.5 * (agent.wm.decoder(feat) - x).pow(2)
+        sprite = (x.sum(2, keepdim=True) > 0).expand_as(x)
+        on, off = (err * sprite).flatten(2).sum(-1).mean(), (err * ~sprite).flatten(2).sum(-1).mean()
+        print(f"{name} ({len(ends)}): predicted reward mean {reward.mean():.3f}, above 1.5: "
+              f"{(reward > 1.5).float().mean():.2f}; reconstruction loss per frame: sprite pixels {on:.2f}, "
+              f"background {off:.2f}")
+
+    still, steps = 0, 0
+    for episode in range(5):
+        obs, _ = env.reset(seed=10_000 + episode)
+        memory, done = agent.initial_state("cpu"), False
+        while not done:
+            with torch.no_grad():
+                action, memory_out = agent.act(torch.as_tensor(obs)[None], memory, explore=False)
+            memory = (*memory_out, action) if algo == "dreamer" else memory_out  # dreamer's state is (h, z, a)
+            before = env.unwrapped.agent_cell
+            obs, _, terminated, truncated, _ = env.step(module.to_env_action(action, env.action_space))
+            still, steps, done = still + (env.unwrapped.agent_cell == before), steps + 1, terminated or truncated
+    print(f"mode-action episodes: the agent did not move on {still / steps:.2f} of {steps} steps")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit(__doc__)
+    main(sys.argv[1], sys.argv[2])
