@@ -30,7 +30,7 @@ Implementation details:
 Deviations from the paper and the reference code (all for a 2-core CPU):
  - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
    LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
-   encoder maps every frame to nearly the same embedding (posterior logits vary ~0.005 across frames), the
+   encoder maps every frame to nearly the same embedding (the posterior logits barely vary between frames), the
    straight-through samples carry no information and the model predicts the mean frame for thousands
    of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
  - Small networks by default (GRU 128, MLPs 2 x 128, 16 x 16 categorical latents, CNN depth 16 on 16x16 images,

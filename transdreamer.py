@@ -32,7 +32,7 @@ Implementation details:
 Deviations from the paper and the reference code (all for a 2-core CPU):
  - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
    LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
-   encoder maps every frame to nearly the same embedding (posterior logits vary ~0.005 across frames), the
+   encoder maps every frame to nearly the same embedding (the posterior logits barely vary between frames), the
    straight-through samples carry no information and the model predicts the mean frame for thousands
    of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
  - Small networks (2 blocks of 128-d, 4 heads, 16 x 16 latents, CNN depth 16 on 16x16 images, windows 16 x 32)

@@ -15,22 +15,16 @@ import os
 import pstats
 import resource
 import sys
-import time
 
 import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
+from transdreamer_speed import fill_replay, timed  # noqa: E402
+
 import dreamer  # noqa: E402
 import envs  # noqa: E402
-
-
-def timed(fn, repeats):
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats * 1000
 
 
 def main():
@@ -48,16 +42,8 @@ def main():
     args = dreamer.parse_args([])
     env = envs.make_env(args.env_id, seed=0, **dreamer.env_kwargs(args))
     agent = dreamer.Dreamer(env.observation_space.shape, 4, True, args)
-    replay = dreamer.Replay(4002, env.observation_space.shape, np.uint8, 4)
+    replay = fill_replay(dreamer, args)  # 2,000 random steps
     obs, _ = env.reset(seed=0)
-    replay.add(obs, np.zeros(4), 0.0, 1.0, 1.0)
-    for _ in range(2000):
-        a = env.action_space.sample()
-        obs, r, term, trunc, _ = env.step(a)
-        replay.add(obs, np.eye(4, dtype=np.float32)[a], r, 0.0 if term else 1.0, 0.0)
-        if term or trunc:
-            obs, _ = env.reset()
-            replay.add(obs, np.zeros(4), 0.0, 1.0, 1.0)
     batch = replay.sample(args.batch_size, args.seq_len, rng, "cpu")
 
     def world_model():

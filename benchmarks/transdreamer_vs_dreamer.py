@@ -102,22 +102,11 @@ def scripted_plan(env, seed, steps=40):
 
 def frames(task, seed=0):
     import numpy as np
-    import torch
-
-    import dreamer
-    import envs
-    import transdreamer
+    from world_model_diagnostics import load_agent
 
     rows, plan, episode_seed = [], None, 30_000
-    for name, module, cls in (("Dreamer", dreamer, dreamer.Dreamer), ("TransDreamer", transdreamer,
-                                                                         transdreamer.TransDreamer)):
-        path = f"runs/bench_{name.lower()}_{task}_seed{seed}/checkpoint.pt"
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        args = module.Args(**state["args"])
-        env = envs.make_env(args.env_id, **module.env_kwargs(args))
-        agent = cls(env.observation_space.shape, env.action_space.n, True, args)
-        agent.load_state_dict(state["agent"])
-        agent.eval()
+    for name in ("Dreamer", "TransDreamer"):
+        module, agent, env, _ = load_agent(name.lower(), f"runs/bench_{name.lower()}_{task}_seed{seed}/checkpoint.pt")
         plan = plan or scripted_plan(env, episode_seed)
         real, pred = module.open_loop_prediction(agent, env, "cpu", episode_seed, steps=len(plan) + 1, plan=plan)
         rows = rows or [("real", real)]

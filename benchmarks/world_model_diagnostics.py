@@ -21,7 +21,9 @@ import envs  # noqa: E402
 import transdreamer  # noqa: E402
 
 
-def main(algo, path, windows=200):
+def load_agent(algo, path):
+    """A trained agent (eval mode) from a checkpoint of `dreamer.py` or `transdreamer.py` on a discrete-action env.
+    Returns (module, agent, env, checkpoint state)."""
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
     cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
     state = torch.load(path, map_location="cpu", weights_only=True)
@@ -29,8 +31,12 @@ def main(algo, path, windows=200):
     env = envs.make_env(args.env_id, **module.env_kwargs(args))
     agent = cls(env.observation_space.shape, env.action_space.n, True, args)
     agent.load_state_dict(state["agent"])
-    agent.eval()
-    replay, T = state["replay"], args.seq_len
+    return module, agent.eval(), env, state
+
+
+def main(algo, path, windows=200):
+    module, agent, env, state = load_agent(algo, path)
+    replay, T = state["replay"], agent.args.seq_len
     paid = np.nonzero(replay["reward"].numpy() > 0)[0]
     paid = paid[paid >= T][-windows:]
     random_ends = np.random.default_rng(0).integers(T, len(replay["obs"]), windows)
