@@ -17,7 +17,8 @@ Implementation details:
  4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
     continuation (Bernoulli logits).
  5. Loss: the TSSM negative ELBO, sum_t [eta_x NLL(x_t) + eta_r NLL(r_t) + eta_c NLL(c_t)] + kl_scale *
-    balanced KL(q(z_t | x_t) || p(z_t | h_t)) with balance 0.8 and free nats, averaged over the window.
+    balanced KL(q(z_t | x_t) || p(z_t | h_t)) with balance 0.8 and free nats, averaged over the window;
+    defaults as the reference (KL scale 0.1, no free nats); the InvertedPendulum benchmarks use 1.0 and 1 nat.
  6. Imagination (world model frozen): K start states (b, t) drawn at random from the batch, t <= T - 1 - H so
     that every imagined position is one the transformer was trained on; the real tokens before t (same episode)
     are the context. Each imagined step appends one token [z, a] (prior sample, actor action) and reads h from
@@ -87,8 +88,8 @@ class Args:
     eta_reward: float = 1.0  # weight of the reward NLL
     eta_cont: float = 1.0  # weight of the continuation NLL (the reference: 5)
     kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
-    kl_free: float = 1.0  # free nats, applied to the batch-mean KL
-    kl_scale: float = 1.0  # weight of the KL term
+    kl_free: float = 0.0  # free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)
+    kl_scale: float = 0.1  # weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)
     imag_starts: int = 256  # K: start states per update
     horizon: int = 15  # imagination horizon H
     gamma: float = 0.99  # discount

@@ -5,8 +5,11 @@
 
 From the checkpoint's own replay: 200 training windows that end on a step that paid +3 and 200 that end at random;
 prints the reward head's prediction at the last step of each (posterior features, as in training) and the
-reconstruction loss split into sprite pixels (any non-black pixel) and background; then 5 evaluation episodes with
-the mode action and the fraction of steps on which the agent did not move (a wall, or a wrong ball bounced it back).
+reconstruction loss split into sprite pixels (any non-black pixel) and background; the mean reward the reward head
+predicts along the actor's imagined rollouts (horizon 15) from windows of the last 5000 replay rows, beside the
+mean reward those rows really collected (a large gap: the actor exploits errors of the model); then 50 episodes
+with the mode action (as in evaluation) and 50 with sampled actions (as in training): the success rate and the
+fraction of steps on which the agent did not move (a wall, or a wrong ball bounced it back).
 """
 
 import os
@@ -34,7 +37,7 @@ def load_agent(algo, path):
     return module, agent.eval(), env, state
 
 
-def main(algo, path, windows=200):
+def main(algo, path, windows=200, episodes=50):
     module, agent, env, state = load_agent(algo, path)
     replay, T = state["replay"], agent.args.seq_len
     paid = np.nonzero(replay["reward"].numpy() > 0)[0]
@@ -56,19 +59,36 @@ def main(algo, path, windows=200):
               f"{(reward > 1.5).float().mean():.2f}; reconstruction loss per frame: sprite pixels {on:.2f}, "
               f"background {off:.2f}")
 
-    still, steps = 0, 0
-    for episode in range(5):
-        obs, _ = env.reset(seed=10_000 + episode)
-        memory, done = agent.initial_state("cpu"), False
-        while not done:
-            with torch.no_grad():
-                action, memory_out = agent.act(torch.as_tensor(obs)[None], memory, explore=False)
-            memory = (*memory_out, action) if algo == "dreamer" else memory_out  # dreamer's state is (h, z, a)
-            before = env.unwrapped.agent_cell
-            obs, _, terminated, truncated, _ = env.step(module.to_env_action(action, env.action_space))
-            still, steps, done = still + (env.unwrapped.agent_cell == before), steps + 1, terminated or truncated
-    print(f"mode-action episodes: the agent did not move on {still / steps:.2f} of {steps} steps")
+    # imagination against reality: the reward head along the actor's imagined rollouts from recent replay windows,
+    # next to the reward per step that the (sampling) policy really collected in the same last rows of replay
+    recent = len(replay["obs"]) - 5000
+    batch = {k: v[(np.arange(recent, len(replay["obs"]) - T, 5000 // windows)[:, None] + np.arange(T))]
+             for k, v in replay.items()}
+    with torch.no_grad():
+        _, _, states = agent.world_model_loss(batch)
+        if algo == "dreamer":
+            feats = agent.imagine(states["h"].flatten(0, 1), states["z"].flatten(0, 1))[0]
+        else:
+            feats = agent.imagine(agent.start_states(states, batch, np.random.default_rng(0)))[0]
+        imagined = agent.wm.reward(feats[1:]).mean()
+    print(f"reward per step: imagined under the actor {imagined:.3f}, collected in the last 5000 replay rows "
+          f"{replay['reward'][recent:].mean():.3f}")
 
+    for explore in (False, True):  # evaluation's mode actions, then training's sampled actions
+        still = steps = successes = 0
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=10_000 + episode)
+            memory, done = agent.initial_state("cpu"), False
+            while not done:
+                with torch.no_grad():
+                    action, memory_out = agent.act(torch.as_tensor(obs)[None], memory, explore=explore)
+                memory = (*memory_out, action) if algo == "dreamer" else memory_out  # dreamer's state is (h, z, a)
+                before = env.unwrapped.agent_cell
+                obs, _, terminated, truncated, info = env.step(module.to_env_action(action, env.action_space))
+                still, steps, done = still + (env.unwrapped.agent_cell == before), steps + 1, terminated or truncated
+            successes += info["success"]
+        print(f"{'sampled' if explore else 'mode'}-action episodes ({episodes}): success {successes / episodes:.2f}, "
+              f"the agent did not move on {still / steps:.2f} of the steps")
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
