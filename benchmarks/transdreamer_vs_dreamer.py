@@ -7,7 +7,8 @@
 TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
 (InvertedPendulum-v5). Each run writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and copies its metrics to
 docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot`
-draws success (or return) against steps and minutes for every saved run and prints the final table. Extra flags
+draws success (or return) against steps and minutes for every saved run, with a random policy's level (500
+episodes) as a dotted line, and prints the final table. Extra flags
 go to the algorithm's script (e.g. --seed 1 --total-steps 20000 --threads 1). `frames` loads both runs' final
 checkpoints, walks one HiddenOrderBalls episode with a scripted policy (the wrong ball first, then the hidden
 order) and draws the real frames over each model's open-loop prediction (5 frames observed, the rest imagined
@@ -49,6 +50,27 @@ def run(algo, task, extra):
     print(result)
 
 
+def random_policy(task, episodes=500):
+    """Mean return and success rate of uniformly random actions (the bar an agent has to clear)."""
+    import numpy as np
+
+    import envs
+
+    flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
+    kwargs = {"num_balls": int(flags["--num-balls"])} if "--num-balls" in flags else {}
+    env = envs.make_env(flags["--env-id"], seed=0, **kwargs)
+    returns, successes = [], []
+    for i in range(episodes):
+        env.reset(seed=10_000 + i)
+        total, done, info = 0.0, False, {}
+        while not done:
+            _, r, terminated, truncated, info = env.step(env.action_space.sample())
+            total, done = total + r, terminated or truncated
+        returns.append(total)
+        successes.append(float(info.get("success", False)))
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
 def plot(task):
     import matplotlib
 
@@ -69,10 +91,15 @@ def plot(task):
         last = rows[-1]
         print(f"| {name} | {last['step']} | {float(last['wall_min']):.1f} | {float(last['eval_return']):.2f} | "
               f"{float(last['eval_success']):.2f} |")
+    random_return, random_success = random_policy(task)
+    print(f"| random policy (500 episodes) | | | {random_return:.2f} | {random_success:.2f} |")
+    for ax in axes:
+        ax.axhline(random_success if balls else random_return, color="grey", ls=":", label="random policy")
     for ax, label in zip(axes, ("environment steps", "wall-clock minutes")):
         ax.set_xlabel(label)
         ax.set_ylabel("success rate" if balls else "evaluation return")
         ax.grid(alpha=0.3)
+        ax.locator_params(axis="x", nbins=5)
     axes[0].legend(fontsize=7)
     fig.suptitle(f"TransDreamer vs Dreamer: {task}", fontsize=9)
     fig.tight_layout()
