@@ -88,8 +88,8 @@ class Args:
     eta_reward: float = 1.0  # weight of the reward NLL
     eta_cont: float = 1.0  # weight of the continuation NLL (the reference: 5)
     kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
-    kl_free: float = 0.0  # free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)
-    kl_scale: float = 0.1  # weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)
+    kl_free: float = 0.0  # free nats, applied to the batch-mean KL (the reference: 0)
+    kl_scale: float = 0.1  # weight of the KL term (the reference: 0.1)
     imag_starts: int = 256  # K: start states per update
     horizon: int = 15  # imagination horizon H
     gamma: float = 0.99  # discount

@@ -90,6 +90,7 @@ def main(algo, path, windows=200, episodes=50):
         print(f"{'sampled' if explore else 'mode'}-action episodes ({episodes}): success {successes / episodes:.2f}, "
               f"the agent did not move on {still / steps:.2f} of the steps")
 
+
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         sys.exit(__doc__)
