@@ -16,8 +16,8 @@ Implementation details:
     of 32 classes sampled with straight-through gradients, or (DreamerV1) a diagonal Gaussian, std = softplus + 0.1.
  4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
     continuation (Bernoulli logits).
- 5. World-model loss = recon + reward_scale * reward + continuation NLL + kl_scale * kl_loss(balance 0.8, free
-    nats on the mean). Defaults: the reference's Atari setting (KL scale 0.1, no free nats); its DMC setting
+ 5. World-model loss = recon + reward + continuation NLL + kl_scale * kl_loss(balance 0.8, free nats on the
+    mean). Defaults: the reference's Atari setting (KL scale 0.1, no free nats); its DMC setting
     (1.0 and 1 free nat) is a flag away and is what the InvertedPendulum benchmarks use.
  6. Imagination starts from every posterior state of the batch (B*T starts), horizon 15, actions from the actor;
     world-model parameters are frozen (requires_grad off) during behaviour learning.
@@ -88,7 +88,6 @@ class Args:
     kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
     kl_free: float = 0.0  # free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)
     kl_scale: float = 0.1  # weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)
-    reward_scale: float = 1.0  # weight of the reward NLL
     horizon: int = 15  # imagination horizon H
     gamma: float = 0.99  # discount
     lambda_: float = 0.95  # lambda of the lambda-returns
@@ -128,8 +127,8 @@ def validate(args):
     for name in ["kl_balance", "gamma", "lambda_"]:
         if not 0 <= getattr(args, name) <= 1:
             raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.kl_free < 0 or args.kl_scale < 0 or args.reward_scale < 0 or args.actor_entropy < 0:
-        raise ValueError("--kl-free, --kl-scale, --reward-scale and --actor-entropy must be non-negative")
+    if args.kl_free < 0 or args.kl_scale < 0 or args.actor_entropy < 0:
+        raise ValueError("--kl-free, --kl-scale and --actor-entropy must be non-negative")
     if args.cem_top > args.cem_candidates:
         raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates ({args.cem_candidates})")
     choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda")}
@@ -396,7 +395,7 @@ class Dreamer(nn.Module):
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
         kl, kl_value = kl_loss(states["post"], states["prior"], a.kl_balance, a.kl_free, a.latent, a.classes)
-        loss = recon + a.reward_scale * reward + cont + a.kl_scale * kl
+        loss = recon + reward + cont + a.kl_scale * kl
         metrics = {"model_loss": loss.item(), "recon_loss": recon.item(), "reward_loss": reward.item(),
                    "cont_loss": cont.item(), "kl": kl_value.item()}
         return loss, metrics, states

@@ -61,7 +61,7 @@ def main(algo, path, windows=200, episodes=50):
 
     # imagination against reality: the reward head along the actor's imagined rollouts from recent replay windows,
     # next to the reward per step that the (sampling) policy really collected in the same last rows of replay
-    recent = len(replay["obs"]) - 5000
+    recent = max(0, len(replay["obs"]) - 5000)
     batch = {k: v[(np.arange(recent, len(replay["obs"]) - T, 5000 // windows)[:, None] + np.arange(T))]
              for k, v in replay.items()}
     with torch.no_grad():
@@ -71,7 +71,8 @@ def main(algo, path, windows=200, episodes=50):
         else:
             feats = agent.imagine(agent.start_states(states, batch, np.random.default_rng(0)))[0]
         imagined = agent.wm.reward(feats[1:]).mean()
-    print(f"reward per step: imagined under the actor {imagined:.3f}, collected in the last 5000 replay rows "
+    rows = len(replay["obs"]) - recent
+    print(f"reward per step: imagined under the actor {imagined:.3f}, collected in the last {rows} replay rows "
           f"{replay['reward'][recent:].mean():.3f}")
 
     for explore in (False, True):  # evaluation's mode actions, then training's sampled actions

@@ -308,20 +308,20 @@ def test_open_loop_prediction_shapes():
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--planner", "foo"], "--planner"), (["--total-steps", "-5"], "--total-steps"),
                                        (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma"),
-                                       (["--reward-scale", "-1"], "--reward-scale")])
+                                       (["--kl-scale", "-1"], "--kl-scale")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         dreamer.parse_args(argv)
     assert flag in capsys.readouterr().err
 
 
-def test_loss_scales_weight_their_terms():
-    """loss = recon + reward_scale * reward + cont + kl_scale * max(KL, free): rebuild it from the logged terms."""
-    agent, batch = _agent_and_batch(reward_scale=3.0, kl_scale=0.5, kl_free=0.0)
+def test_kl_scale_weights_the_kl_term():
+    """loss = recon + reward + cont + kl_scale * max(KL, free): rebuild it from the logged terms."""
+    agent, batch = _agent_and_batch(kl_scale=0.5, kl_free=0.0)
     torch.manual_seed(1)
     loss, m, _ = agent.world_model_loss(batch)
     # with balance alpha and no free nats, the KL term's value is alpha * KL + (1 - alpha) * KL = KL
-    expected = m["recon_loss"] + 3.0 * m["reward_loss"] + m["cont_loss"] + 0.5 * m["kl"]
+    expected = m["recon_loss"] + m["reward_loss"] + m["cont_loss"] + 0.5 * m["kl"]
     assert loss.item() == pytest.approx(expected, rel=1e-5)
 
 
