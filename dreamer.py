@@ -25,6 +25,8 @@ Implementation details:
     predicted continuation of s_{t+1}; values from the slow target critic; loss weights = cumulative discounts.
  8. Actor: REINFORCE with the target-critic baseline (discrete), or backpropagation of R_t through the learned
     dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only. Critic: regression onto R_t.
+    Discrete policies mix 1% uniform into their probabilities (DreamerV3's unimix); `--return-norm` divides the
+    actor's returns by DreamerV3's scale max(1, S), S an EMA of the returns' 5-95% percentile range.
     The target critic is a hard copy made every 100 updates.
  9. Acting: the posterior is updated with each real observation; actions are sampled in training and the mode is
     used in evaluation. `--planner cem` replaces the actor with PlaNet's CEM over the model's predicted rewards.
@@ -43,6 +45,14 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
  - A plain GRUCell (no layer norm inside the cell); Adam(W) with the reference's eps, clip and decay, larger rates.
  - Windows may cross episode boundaries (reset at is_first) instead of being cut inside single episodes.
  - The tanh-Gaussian's entropy is estimated from the sampled action (-log pi(a|s)), as the reference does by sampling.
+ - Entropy bonus 3e-2 by default (the reference: 1e-3 for Atari, 1e-4 for DMC; the InvertedPendulum benchmarks
+   pass 3e-3) and DreamerV3's 1% unimix for discrete actions. At 3e-3 on HiddenOrderBalls the policy's entropy
+   fell from 1.38 to 0.02 within 200 updates on the first, still poor world model, and the mode action stayed one
+   fixed direction (with 1 ball the agent did not move on 80% of the steps, pushing into a wall), although an MLP
+   probe on the same features picks a move towards the ball on 97% of held-out states (measured by
+   `benchmarks/actor_in_frozen_model.py`, which also trains a fresh actor inside a frozen model). DreamerV3's
+   return normalisation is a flag, off by default: this task's rare farms (a ball next to the start pays on every
+   step) blow its scale up to 30 and more.
  - CEM defaults are scaled down from PlaNet's 12 x 1000 candidates x 10 iterations to 12 x 200 x 5.
 """
 
@@ -91,7 +101,9 @@ class Args:
     horizon: int = 15  # imagination horizon H
     gamma: float = 0.99  # discount
     lambda_: float = 0.95  # lambda of the lambda-returns
-    actor_entropy: float = 3e-3  # entropy bonus eta
+    actor_entropy: float = 3e-2  # entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)
+    actor_unimix: float = 0.01  # DreamerV3: discrete policies mix this share of uniform into their probabilities
+    return_norm: bool = False  # DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)
     target_every: int = 100  # updates between slow-critic copies
     model_lr: float = 1e-3  # world-model learning rate
     actor_lr: float = 2e-4  # actor learning rate
@@ -129,6 +141,8 @@ def validate(args):
             raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     if args.kl_free < 0 or args.kl_scale < 0 or args.actor_entropy < 0:
         raise ValueError("--kl-free, --kl-scale and --actor-entropy must be non-negative")
+    if not 0 <= args.actor_unimix < 1:
+        raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
     if args.cem_top > args.cem_candidates:
         raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates ({args.cem_candidates})")
     choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda")}
@@ -261,15 +275,16 @@ class RSSM(nn.Module):
 class Actor(nn.Module):
     """pi(a | s): categorical over Discrete actions, or a tanh-transformed Gaussian in [-1, 1]^A."""
 
-    def __init__(self, feat_dim, act_dim, hidden, discrete):
+    def __init__(self, feat_dim, act_dim, hidden, discrete, unimix=0.0):
         super().__init__()
-        self.discrete = discrete
+        self.discrete, self.unimix = discrete, unimix
         self.net = mlp(feat_dim, hidden, act_dim if discrete else 2 * act_dim)
 
     def dist(self, feat):
         out = self.net(feat)
-        if self.discrete:
-            return td.OneHotCategorical(logits=out)
+        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A of the probability
+            probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
+            return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
         mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
         return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
@@ -368,8 +383,9 @@ class Dreamer(nn.Module):
         super().__init__()
         self.args, self.discrete, self.act_dim = args, discrete, act_dim
         self.wm = WorldModel(obs_shape, act_dim, args)
-        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete)
+        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete, args.actor_unimix)
         self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
+        self.register_buffer("return_scale", torch.zeros(()))  # EMA of the returns' 5-95% range (in checkpoints)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
         self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
@@ -426,16 +442,24 @@ class Dreamer(nn.Module):
             returns = lambda_return(reward, value, discount, a.lambda_)  # (H, N)
             # weight_t = P(episode still running at s_t) = c_start * d_0 * ... * d_{t-1}
             weight = torch.cumprod(torch.cat([cont_start[None], discount[:-1]]), 0).detach()
+            scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
             if self.discrete:  # REINFORCE with the target critic as baseline
-                objective = logp * (returns - value[:-1]).detach()
+                objective = logp * ((returns - value[:-1]) / scale).detach()
             else:  # dynamics backpropagation: the gradient of R_t flows through the model into the actions
-                objective = returns
+                objective = returns / scale
             actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
         value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
         critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
+
+    def normalise_returns(self, returns):
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
+        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
+        low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
+        self.return_scale.mul_(0.99).add_(0.01 * (high - low))
+        return self.return_scale.clamp(min=1.0)
 
     def update(self, batch):
         """One training step: world model on the batch, then actor and critic from all B*T posterior states."""

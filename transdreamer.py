@@ -25,7 +25,8 @@ Implementation details:
     the output; a key-value cache makes each step cost one token (`cache=False` recomputes the whole sequence
     every step, as the reference does; both give the same states).
  7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
-    REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic.
+    REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic;
+    DreamerV3's 1% unimix for discrete policies and, as a flag (`--return-norm`), its return normalisation.
  8. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's output over them
     (recomputed each step, positions 0..); z_t is sampled from the posterior as in training; actions are sampled
     in training and the mode is used in evaluation.
@@ -42,6 +43,8 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
    sinusoidal ones; loss terms averaged over time (the reference sums them and divides by 15).
  - Starts are K random (b, t) pairs each with its own history (the reference shares one random t across the
    batch); a key-value cache instead of recomputing the window at every imagined step.
+ - Entropy bonus 3e-2 by default (DreamerV2: 1e-3 for Atari; the InvertedPendulum benchmarks pass 3e-3) and
+   DreamerV3's unimix, as in dreamer.py (its docstring gives the measurements behind both).
  - The image decoder is dreamer.py's (a linear layer onto a half-resolution grid, one transposed conv, one conv).
 """
 
@@ -94,7 +97,9 @@ class Args:
     horizon: int = 15  # imagination horizon H
     gamma: float = 0.99  # discount
     lambda_: float = 0.95  # lambda of the lambda-returns
-    actor_entropy: float = 3e-3  # entropy bonus eta
+    actor_entropy: float = 3e-2  # entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)
+    actor_unimix: float = 0.01  # DreamerV3: discrete policies mix this share of uniform into their probabilities
+    return_norm: bool = False  # DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)
     target_every: int = 100  # updates between slow-critic copies
     model_lr: float = 1e-3  # world-model learning rate
     actor_lr: float = 2e-4  # actor learning rate
@@ -133,6 +138,8 @@ def validate(args):
     for name in ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]:
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(args, name)}")
+    if not 0 <= args.actor_unimix < 1:
+        raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
     if args.device not in ("auto", "cpu", "cuda"):
         raise ValueError(f"--device must be one of auto, cpu, cuda, got {args.device!r}")
     if args.env_id not in gym.registry:
@@ -276,15 +283,16 @@ def episode_mask(is_first):
 class Actor(nn.Module):
     """pi(a | s): categorical over Discrete actions, or a tanh-transformed Gaussian in [-1, 1]^A."""
 
-    def __init__(self, feat_dim, act_dim, hidden, discrete):
+    def __init__(self, feat_dim, act_dim, hidden, discrete, unimix=0.0):
         super().__init__()
-        self.discrete = discrete
+        self.discrete, self.unimix = discrete, unimix
         self.net = mlp(feat_dim, hidden, act_dim if discrete else 2 * act_dim)
 
     def dist(self, feat):
         out = self.net(feat)
-        if self.discrete:
-            return td.OneHotCategorical(logits=out)
+        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A of the probability
+            probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
+            return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
         mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
         return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
@@ -367,8 +375,9 @@ class TransDreamer(nn.Module):
         super().__init__()
         self.args, self.discrete, self.act_dim = args, discrete, act_dim
         self.wm = WorldModel(obs_shape, act_dim, args)
-        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete)
+        self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete, args.actor_unimix)
         self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
+        self.register_buffer("return_scale", torch.zeros(()))  # EMA of the returns' 5-95% range (in checkpoints)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
         self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
@@ -464,16 +473,24 @@ class TransDreamer(nn.Module):
             value = self.target_critic(feats).squeeze(-1)  # v(s_0 .. s_H): (H+1, K)
             returns = lambda_return(reward, value, discount, a.lambda_)  # (H, K)
             weight = torch.cumprod(torch.cat([start["cont"][None], discount[:-1]]), 0).detach()
+            scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
             if self.discrete:  # REINFORCE with the target critic as baseline
-                objective = logp * (returns - value[:-1]).detach()
+                objective = logp * ((returns - value[:-1]) / scale).detach()
             else:  # dynamics backpropagation through the transformer
-                objective = returns
+                objective = returns / scale
             actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
         value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
         critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
+
+    def normalise_returns(self, returns):
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
+        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
+        low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
+        self.return_scale.mul_(0.99).add_(0.01 * (high - low))
+        return self.return_scale.clamp(min=1.0)
 
     def update(self, batch, rng):
         """One training step: world model on the batch, then actor and critic from K imagined starts."""

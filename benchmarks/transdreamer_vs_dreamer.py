@@ -29,7 +29,8 @@ TASKS = {
     "balls2": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "2", "--total-steps", "40000",
                "--eval-every", "5000", "--eval-episodes", "50"],
     "pendulum": ["--env-id", "InvertedPendulum-v5", "--total-steps", "20000", "--prefill", "2500",
-                 "--eval-every", "2000", "--eval-episodes", "10", "--kl-scale", "1.0", "--kl-free", "1.0"],
+                 "--eval-every", "2000", "--eval-episodes", "10", "--kl-scale", "1.0", "--kl-free", "1.0",
+                 "--actor-entropy", "3e-3"],
 }
 
 

@@ -212,6 +212,38 @@ def test_world_model_overfits_a_fixed_batch():
     assert recon[-1] < mean_frame / 2  # and the sprites are reconstructed, not only the background
 
 
+def test_return_scale_is_an_ema_of_the_percentile_range_floored_at_one():
+    agent = td.TransDreamer((4,), 2, True, td.Args(**TINY))
+    returns = torch.arange(101.0).reshape(1, 101)  # Per(R, 5) = 5 and Per(R, 95) = 95 exactly: range 90
+    assert agent.normalise_returns(returns).item() == pytest.approx(1.0)  # S = 0.01 * 90 = 0.9, floored at 1
+    assert agent.normalise_returns(returns).item() == pytest.approx(0.99 * 0.9 + 0.9)  # 1.791
+    assert agent.normalise_returns(torch.zeros(3, 5)).item() == pytest.approx(0.99 * 1.791)  # range 0: decay only
+    assert "return_scale" in agent.state_dict()
+
+
+def test_return_scale_divides_the_reinforce_objective():
+    agent, batch = _agent_and_batch(actor_entropy=0.0)
+    _, _, states = agent.world_model_loss(batch)
+    losses = {}
+    for norm in (False, True):
+        agent.args.return_norm = norm
+        agent.return_scale.fill_(1e6)  # S = 0.99e6 + 0.01 * range after the update: the range is negligible
+        torch.manual_seed(3)
+        start = agent.start_states(states, batch, np.random.default_rng(0))
+        losses[norm] = agent.behaviour_loss(start)[0].item()
+    assert losses[False] != 0 and losses[True] == pytest.approx(losses[False] / 0.99e6, rel=1e-3)
+
+
+def test_unimix_keeps_every_action_possible_and_the_mode():
+    actor = td.Actor(3, 4, 8, discrete=True, unimix=0.01)
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.copy_(torch.tensor([20.0, -20.0, -20.0, -20.0]))  # softmax: (1, 0, 0, 0) to 1e-17
+    probs = actor.dist(torch.zeros(2, 3)).probs
+    torch.testing.assert_close(probs, torch.tensor([[0.9925, 0.0025, 0.0025, 0.0025]] * 2))  # 0.99 p + 0.01 / 4
+    assert actor.mode(torch.zeros(2, 3)).argmax(-1).tolist() == [0, 0]
+
+
 @pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
 def test_behaviour_updates_leave_the_world_model_unchanged(env_id):
     agent, batch = _agent_and_batch(env_id, steps=250)

@@ -1,0 +1,142 @@
+"""Does Dreamer's actor learn to walk to a ball inside a trained world model that is never updated?
+
+    python benchmarks/actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-3] [--return-norm]
+
+CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 (its world model and its replay), e.g. the one that
+`python dreamer.py --num-balls 1 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3
+--return-norm --run-dir runs/balls1` writes. A fresh actor and critic (with the behaviour flags given here, the
+rest from the checkpoint) are trained only in imagination from the replay's windows. Printed every 250 updates,
+on 1000 replay states whose agent and ball 0 are read off the frame: the share where the actor's mode moves
+towards ball 0 (`approach`; a random policy: about 0.45), the mean probability of such moves, the policy's
+entropy and the return scale; every 1000 updates the success over 30 real episodes with the mode action. First, an
+MLP of the actor's size is trained by supervised learning on the same features to pick an approaching move: its
+held-out accuracy says whether the features carry what the actor needs.
+"""
+
+import argparse
+import copy
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from world_model_diagnostics import load_agent  # noqa: E402
+
+import dreamer  # noqa: E402
+import envs  # noqa: E402
+
+
+def cell(frame, colour, cell_px=2):
+    """(row, col) of the first cell drawn in `colour` in a (3, H, W) frame, or None."""
+    found = np.argwhere((frame[:, ::cell_px, ::cell_px].transpose(1, 2, 0) == colour).all(-1))
+    return tuple(found[0]) if len(found) else None
+
+
+def approach_labels(frames):
+    """(N, 4) bool: which actions (up, down, left, right) reduce the distance to ball 0; rows without one: False."""
+    labels = np.zeros((len(frames), 4), bool)
+    for i, frame in enumerate(frames):
+        agent, ball = cell(frame, envs.AGENT_COLOUR), cell(frame, envs.BALL_COLOURS[0])
+        if agent is not None and ball is not None:
+            labels[i] = ball[0] < agent[0], ball[0] > agent[0], ball[1] < agent[1], ball[1] > agent[1]
+    return labels
+
+
+def features(agent, replay, ends):
+    """Posterior features [h, z] at the last step of the training windows that end at `ends`."""
+    T = agent.args.seq_len
+    batch = {k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()}
+    with torch.no_grad():
+        states = agent.world_model_loss(batch)[2]
+    return torch.cat([states["h"][:, -1], states["z"][:, -1]], -1)
+
+
+def real_success(agent, env, episodes=30):
+    successes = 0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=10_000 + episode)
+        state, done = agent.initial_state("cpu"), False
+        while not done:
+            action, (h, z) = agent.act(torch.as_tensor(obs)[None], state, explore=False)
+            state = (h, z, action)
+            obs, _, terminated, truncated, info = env.step(int(action.argmax()))
+            done = terminated or truncated
+        successes += info["success"]
+    return successes / episodes
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--updates", type=int, default=1000)
+    parser.add_argument("--actor-entropy", type=float)
+    parser.add_argument("--actor-lr", type=float)
+    parser.add_argument("--actor-unimix", type=float)
+    parser.add_argument("--return-norm", action=argparse.BooleanOptionalAction)
+    parser.add_argument("--threads", type=int, default=1)
+    flags = parser.parse_args()
+    torch.set_num_threads(flags.threads)
+    _, agent, env, state = load_agent("dreamer", flags.checkpoint)
+    a = agent.args
+    for name in ("actor_entropy", "actor_lr", "actor_unimix", "return_norm"):
+        if getattr(flags, name) is not None:
+            setattr(a, name, getattr(flags, name))
+    replay = state["replay"]
+    rng = np.random.default_rng(0)
+    ends = rng.integers(a.seq_len, len(replay["obs"]), 2000)
+    labels = approach_labels(replay["obs"].numpy()[ends])
+    keep = labels.any(-1)
+    feats, labels = features(agent, replay, ends[keep]), torch.as_tensor(labels[keep])
+    train, test = slice(0, len(feats) // 2), slice(len(feats) // 2, None)
+
+    torch.manual_seed(0)  # the probe: can an actor-sized MLP read the approaching moves off these features?
+    probe = dreamer.mlp(agent.wm.feat_dim, a.hidden, agent.act_dim)
+    opt = torch.optim.Adam(probe.parameters(), 1e-3)
+    for _ in range(500):
+        i = torch.randint(0, len(feats) // 2, (256,))
+        logp = torch.log_softmax(probe(feats[train][i]), -1)
+        loss = -torch.logsumexp(logp.masked_fill(~labels[train][i], -1e9), -1).mean()  # -log P(an approaching move)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pick = probe(feats[test]).argmax(-1)
+    print(f"probe: held-out accuracy {labels[test][torch.arange(len(pick)), pick].float().mean():.2f} after 500 "
+          f"supervised steps ({len(feats)} states, half held out)")
+
+    torch.manual_seed(1)  # a fresh actor and critic; the world model stays as trained
+    agent.actor = dreamer.Actor(agent.wm.feat_dim, agent.act_dim, a.hidden, True, a.actor_unimix)
+    agent.critic = dreamer.mlp(agent.wm.feat_dim, a.hidden, 1)
+    agent.target_critic = copy.deepcopy(agent.critic).requires_grad_(False)
+    agent.return_scale.zero_()
+    adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
+    agent.opts = {"actor": adam(agent.actor, a.actor_lr), "critic": adam(agent.critic, a.critic_lr)}
+    windows = dreamer.Replay(len(replay["obs"]), replay["obs"].shape[1:], np.uint8, agent.act_dim)
+    windows.load_state_dict(replay)
+    print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, return norm {a.return_norm}")
+    for update in range(flags.updates + 1):
+        if update % 250 == 0:
+            with torch.no_grad():
+                probs = agent.actor.dist(feats).probs
+            mode_ok = labels[torch.arange(len(labels)), probs.argmax(-1)].float().mean()
+            p_ok, entropy = (probs * labels).sum(-1).mean(), agent.actor.dist(feats).entropy().mean()
+            line = (f"update {update}: approach {mode_ok:.2f}, P(approaching move) {p_ok:.2f}, entropy "
+                    f"{entropy:.2f}, return scale {agent.return_scale.item():.1f}")
+            if update % 1000 == 0:
+                line += f", real success (30 episodes) {real_success(agent, env):.2f}"
+            print(line, flush=True)
+        batch = windows.sample(a.batch_size, a.seq_len, rng, "cpu")
+        with torch.no_grad():
+            states = agent.world_model_loss(batch)[2]
+        actor_loss, critic_loss, _ = agent.behaviour_loss(states["h"].flatten(0, 1), states["z"].flatten(0, 1),
+                                                          batch["cont"].flatten())
+        agent._step("actor", actor_loss, agent.actor)
+        agent._step("critic", critic_loss, agent.critic)
+        if update % a.target_every == 0:
+            agent.target_critic.load_state_dict(agent.critic.state_dict())
+
+
+if __name__ == "__main__":
+    main()
