@@ -26,7 +26,8 @@ Implementation details:
  8. Actor: REINFORCE with the target-critic baseline (discrete), or backpropagation of R_t through the learned
     dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only. Critic: regression onto R_t.
     Discrete policies mix 1% uniform into their probabilities (DreamerV3's unimix); `--return-norm` divides the
-    actor's returns by DreamerV3's scale max(1, S), S an EMA of the returns' 5-95% percentile range.
+    actor's returns by DreamerV3's scale max(1, S), S an EMA of the returns' 5-95% percentile range;
+    `--symlog-critic` regresses symlog(R_t) and reads values as symexp (DreamerV3 uses a two-hot critic instead).
     The target critic is a hard copy made every 100 updates.
  9. Acting: the posterior is updated with each real observation; actions are sampled in training and the mode is
     used in evaluation. `--planner cem` replaces the actor with PlaNet's CEM over the model's predicted rewards.
@@ -46,9 +47,9 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
  - Windows may cross episode boundaries (reset at is_first) instead of being cut inside single episodes.
  - The tanh-Gaussian's entropy is estimated from the sampled action (-log pi(a|s)), as the reference does by sampling.
  - Entropy bonus 3e-2 by default (the reference: 1e-3 for Atari, 1e-4 for DMC; the InvertedPendulum benchmarks
-   pass 3e-3) and DreamerV3's 1% unimix for discrete actions. At 3e-3 on HiddenOrderBalls the policy's entropy
-   fell from 1.38 to 0.02 within 200 updates on the first, still poor world model, and the mode action stayed one
-   fixed direction (with 1 ball the agent did not move on 80% of the steps, pushing into a wall), although an MLP
+   pass 3e-3) and DreamerV3's 1% unimix for discrete actions. At 3e-3 on HiddenOrderBalls with 1 ball the
+   policy's entropy fell from 1.38 to 0.02 within 200 updates on the first, still poor world model (2 balls: 0.46
+   after 400) and the mode action stayed one direction (the agent did not move on 80% of the steps), although an MLP
    probe on the same features picks a move towards the ball on 97% of held-out states (measured by
    `benchmarks/actor_in_frozen_model.py`, which also trains a fresh actor inside a frozen model). DreamerV3's
    return normalisation is a flag, off by default: this task's rare farms (a ball next to the start pays on every
@@ -104,6 +105,7 @@ class Args:
     actor_entropy: float = 3e-2  # entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)
     actor_unimix: float = 0.01  # DreamerV3: discrete policies mix this share of uniform into their probabilities
     return_norm: bool = False  # DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)
+    symlog_critic: bool = False  # DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)
     target_every: int = 100  # updates between slow-critic copies
     model_lr: float = 1e-3  # world-model learning rate
     actor_lr: float = 2e-4  # actor learning rate
@@ -347,6 +349,16 @@ def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32
     return loss, lhs.detach()
 
 
+def symlog(x):
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    """The inverse of symlog: sign(x) (exp(|x|) - 1)."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
 
@@ -438,7 +450,7 @@ class Dreamer(nn.Module):
             feats, actions, logp, ent = self.imagine(h, z)
             reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, N)
             discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, N)
-            value = self.target_critic(feats).squeeze(-1)  # v(s_0 .. s_H): (H+1, N)
+            value = self.value(self.target_critic, feats)  # v(s_0 .. s_H): (H+1, N)
             returns = lambda_return(reward, value, discount, a.lambda_)  # (H, N)
             # weight_t = P(episode still running at s_t) = c_start * d_0 * ... * d_{t-1}
             weight = torch.cumprod(torch.cat([cont_start[None], discount[:-1]]), 0).detach()
@@ -448,11 +460,18 @@ class Dreamer(nn.Module):
             else:  # dynamics backpropagation: the gradient of R_t flows through the model into the actions
                 objective = returns / scale
             actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
-        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
-        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # in symlog space with --symlog-critic
+        target = symlog(returns.detach()) if a.symlog_critic else returns.detach()
+        critic_loss = (weight * 0.5 * (value_pred - target).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
+
+    def value(self, critic, feat):
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near
+        1 then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
+        out = critic(feat).squeeze(-1)
+        return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
         """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's

@@ -26,7 +26,8 @@ Implementation details:
     every step, as the reference does; both give the same states).
  7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
     REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic;
-    DreamerV3's 1% unimix for discrete policies and, as a flag (`--return-norm`), its return normalisation.
+    DreamerV3's 1% unimix for discrete policies and, as flags, its return normalisation (`--return-norm`) and a
+    symlog critic (`--symlog-critic`: regress symlog(R_t), read values as symexp).
  8. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's output over them
     (recomputed each step, positions 0..); z_t is sampled from the posterior as in training; actions are sampled
     in training and the mode is used in evaluation.
@@ -100,6 +101,7 @@ class Args:
     actor_entropy: float = 3e-2  # entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)
     actor_unimix: float = 0.01  # DreamerV3: discrete policies mix this share of uniform into their probabilities
     return_norm: bool = False  # DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)
+    symlog_critic: bool = False  # DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)
     target_every: int = 100  # updates between slow-critic copies
     model_lr: float = 1e-3  # world-model learning rate
     actor_lr: float = 2e-4  # actor learning rate
@@ -341,6 +343,16 @@ def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
     return loss, lhs.detach()
 
 
+def symlog(x):
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    """The inverse of symlog: sign(x) (exp(|x|) - 1)."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
 
@@ -470,7 +482,7 @@ class TransDreamer(nn.Module):
             feats, actions, logp, ent = self.imagine(start)
             reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, K)
             discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, K)
-            value = self.target_critic(feats).squeeze(-1)  # v(s_0 .. s_H): (H+1, K)
+            value = self.value(self.target_critic, feats)  # v(s_0 .. s_H): (H+1, K)
             returns = lambda_return(reward, value, discount, a.lambda_)  # (H, K)
             weight = torch.cumprod(torch.cat([start["cont"][None], discount[:-1]]), 0).detach()
             scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
@@ -479,11 +491,18 @@ class TransDreamer(nn.Module):
             else:  # dynamics backpropagation through the transformer
                 objective = returns / scale
             actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
-        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)
-        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # in symlog space with --symlog-critic
+        target = symlog(returns.detach()) if a.symlog_critic else returns.detach()
+        critic_loss = (weight * 0.5 * (value_pred - target).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
+
+    def value(self, critic, feat):
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near
+        1 then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
+        out = critic(feat).squeeze(-1)
+        return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
         """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's

@@ -1,16 +1,19 @@
 """Does Dreamer's actor learn to walk to a ball inside a trained world model that is never updated?
 
-    python benchmarks/actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-3] [--return-norm]
+    python benchmarks/actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2] [--return-norm]
+        [--symlog-critic] [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
 
 CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 (its world model and its replay), e.g. the one that
 `python dreamer.py --num-balls 1 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3
---return-norm --run-dir runs/balls1` writes. A fresh actor and critic (with the behaviour flags given here, the
-rest from the checkpoint) are trained only in imagination from the replay's windows. Printed every 250 updates,
-on 1000 replay states whose agent and ball 0 are read off the frame: the share where the actor's mode moves
-towards ball 0 (`approach`; a random policy: about 0.45), the mean probability of such moves, the policy's
-entropy and the return scale; every 1000 updates the success over 30 real episodes with the mode action. First, an
-MLP of the actor's size is trained by supervised learning on the same features to pick an approaching move: its
-held-out accuracy says whether the features carry what the actor needs.
+--return-norm --run-dir runs/balls1` writes. First, an MLP of the actor's size is trained by supervised learning on
+the model's features of replay states to pick a move towards ball 0 (agent and ball read off the frame): its
+held-out accuracy says whether the features carry what the actor needs. Then a fresh actor and critic (with the
+behaviour flags given here, the rest from the checkpoint) are trained only in imagination from the replay's
+windows. Printed every 250 updates, on 2000 replay states: the share where the actor's mode moves towards ball 0
+(`approach`; a random policy: about 0.45), the mean probability of such moves, the policy's entropy, the return
+scale and (one ball only) the reward per step the model predicts along the actor's imagined rollouts beside what
+the real env pays for the same actions from the same states; every 500 updates, over 30 real episodes with mode
+and with sampled actions, the success and the approach share of the mode on the states visited.
 """
 
 import argparse
@@ -53,18 +56,41 @@ def features(agent, replay, ends):
     return torch.cat([states["h"][:, -1], states["z"][:, -1]], -1)
 
 
-def real_success(agent, env, episodes=30):
-    successes = 0
+def imagined_and_real_reward(agent, env, replay, ends, labels):
+    """Mean reward per step the reward head predicts along the actor's imagined rollouts from replay states, and
+    what the real env pays for the same actions from the same states (rebuilt from the frame; one ball only)."""
+    T = agent.args.seq_len
+    batch = {k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()}
+    with torch.no_grad():
+        states = agent.world_model_loss(batch)[2]
+        feats, actions, _, _ = agent.imagine(states["h"][:, -1], states["z"][:, -1])
+        imagined = agent.wm.reward(feats[1:]).squeeze(-1)  # (H, N)
+    real, u = [], env.unwrapped
+    for j, frame in enumerate(replay["obs"].numpy()[ends]):
+        env.reset(seed=j)
+        u.ball_cells, u.order, u.visible, u.paid = [cell(frame, envs.BALL_COLOURS[0])], [0], [True], [False]
+        u.agent_cell, u.progress, u.steps = cell(frame, envs.AGENT_COLOUR), 0, 0
+        real.append([env.step(int(a))[1] for a in actions[:, j].argmax(-1)])
+    return imagined.mean().item(), float(np.mean(real))
+
+
+@torch.no_grad()
+def real_success(agent, env, explore, episodes=30):
+    """Success over fresh episodes (mode or sampled actions), and the approach share of the mode on their states."""
+    successes, approach = 0, []
     for episode in range(episodes):
         obs, _ = env.reset(seed=10_000 + episode)
         state, done = agent.initial_state("cpu"), False
         while not done:
-            action, (h, z) = agent.act(torch.as_tensor(obs)[None], state, explore=False)
+            action, (h, z) = agent.act(torch.as_tensor(obs)[None], state, explore=explore)
+            good = approach_labels(obs[None])[0]
+            if good.any():
+                approach.append(good[agent.actor.mode(torch.cat([h, z], -1)).argmax().item()])
             state = (h, z, action)
             obs, _, terminated, truncated, info = env.step(int(action.argmax()))
             done = terminated or truncated
         successes += info["success"]
-    return successes / episodes
+    return successes / episodes, float(np.mean(approach))
 
 
 def main():
@@ -75,12 +101,14 @@ def main():
     parser.add_argument("--actor-lr", type=float)
     parser.add_argument("--actor-unimix", type=float)
     parser.add_argument("--return-norm", action=argparse.BooleanOptionalAction)
+    parser.add_argument("--gamma", type=float)
+    parser.add_argument("--symlog-critic", action=argparse.BooleanOptionalAction)
     parser.add_argument("--threads", type=int, default=1)
     flags = parser.parse_args()
     torch.set_num_threads(flags.threads)
     _, agent, env, state = load_agent("dreamer", flags.checkpoint)
     a = agent.args
-    for name in ("actor_entropy", "actor_lr", "actor_unimix", "return_norm"):
+    for name in ("actor_entropy", "actor_lr", "actor_unimix", "return_norm", "gamma", "symlog_critic"):
         if getattr(flags, name) is not None:
             setattr(a, name, getattr(flags, name))
     replay = state["replay"]
@@ -90,6 +118,7 @@ def main():
     keep = labels.any(-1)
     feats, labels = features(agent, replay, ends[keep]), torch.as_tensor(labels[keep])
     train, test = slice(0, len(feats) // 2), slice(len(feats) // 2, None)
+    one_ball = env.unwrapped.num_balls == 1
 
     torch.manual_seed(0)  # the probe: can an actor-sized MLP read the approaching moves off these features?
     probe = dreamer.mlp(agent.wm.feat_dim, a.hidden, agent.act_dim)
@@ -115,7 +144,8 @@ def main():
     agent.opts = {"actor": adam(agent.actor, a.actor_lr), "critic": adam(agent.critic, a.critic_lr)}
     windows = dreamer.Replay(len(replay["obs"]), replay["obs"].shape[1:], np.uint8, agent.act_dim)
     windows.load_state_dict(replay)
-    print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, return norm {a.return_norm}")
+    print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, return norm {a.return_norm}, "
+          f"gamma {a.gamma}, symlog critic {a.symlog_critic}")
     for update in range(flags.updates + 1):
         if update % 250 == 0:
             with torch.no_grad():
@@ -124,8 +154,13 @@ def main():
             p_ok, entropy = (probs * labels).sum(-1).mean(), agent.actor.dist(feats).entropy().mean()
             line = (f"update {update}: approach {mode_ok:.2f}, P(approaching move) {p_ok:.2f}, entropy "
                     f"{entropy:.2f}, return scale {agent.return_scale.item():.1f}")
-            if update % 1000 == 0:
-                line += f", real success (30 episodes) {real_success(agent, env):.2f}"
+            if one_ball:
+                line += ", reward per step imagined / real for the same actions %.3f / %.3f" % imagined_and_real_reward(
+                    agent, env, replay, ends[keep][:300], labels)
+            if update % 500 == 0:
+                line += (", real episodes (30): success / approach of the mode with mode actions %.2f / %.2f, "
+                         "with sampled actions %.2f / %.2f" % (*real_success(agent, env, False),
+                                                              *real_success(agent, env, True)))
             print(line, flush=True)
         batch = windows.sample(a.batch_size, a.seq_len, rng, "cpu")
         with torch.no_grad():

@@ -209,6 +209,18 @@ def test_return_scale_divides_the_reinforce_objective():
     assert losses[False] != 0 and losses[True] == pytest.approx(losses[False] / 0.99e6, rel=1e-3)
 
 
+def test_symlog_critic_reads_values_through_symexp():
+    x = torch.tensor([-(math.e ** 2 - 1), -1.0, 0.0, math.e - 1, 300.0])
+    torch.testing.assert_close(dreamer.symlog(x), torch.tensor([-2.0, -math.log(2), 0.0, 1.0, math.log(301)]))
+    torch.testing.assert_close(dreamer.symexp(dreamer.symlog(x)), x)
+    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY, symlog_critic=True))
+    with torch.no_grad():
+        agent.critic[-1].weight.zero_()
+        agent.critic[-1].bias.fill_(1.0)  # the critic outputs 1 everywhere: symlog(v) = 1, so v = e - 1
+    torch.testing.assert_close(agent.value(agent.critic, torch.zeros(3, agent.wm.feat_dim)),
+                               torch.full((3,), math.e - 1))
+
+
 def test_unimix_keeps_every_action_possible_and_the_mode():
     actor = dreamer.Actor(3, 4, 8, discrete=True, unimix=0.01)
     with torch.no_grad():
