@@ -47,24 +47,20 @@ def approach_labels(frames):
     return labels
 
 
-def features(agent, replay, ends):
-    """Posterior features [h, z] at the last step of the training windows that end at `ends`."""
+@torch.no_grad()
+def last_states(agent, replay, ends):
+    """Posterior (h, z) at the last step of the training windows that end at `ends`."""
     T = agent.args.seq_len
-    batch = {k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()}
-    with torch.no_grad():
-        states = agent.world_model_loss(batch)[2]
-    return torch.cat([states["h"][:, -1], states["z"][:, -1]], -1)
+    states = agent.world_model_loss({k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()})[2]
+    return states["h"][:, -1], states["z"][:, -1]
 
 
-def imagined_and_real_reward(agent, env, replay, ends, labels):
+@torch.no_grad()
+def imagined_and_real_reward(agent, env, replay, ends):
     """Mean reward per step the reward head predicts along the actor's imagined rollouts from replay states, and
     what the real env pays for the same actions from the same states (rebuilt from the frame; one ball only)."""
-    T = agent.args.seq_len
-    batch = {k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()}
-    with torch.no_grad():
-        states = agent.world_model_loss(batch)[2]
-        feats, actions, _, _ = agent.imagine(states["h"][:, -1], states["z"][:, -1])
-        imagined = agent.wm.reward(feats[1:]).squeeze(-1)  # (H, N)
+    feats, actions, _, _ = agent.imagine(*last_states(agent, replay, ends))
+    imagined = agent.wm.reward(feats[1:]).squeeze(-1)  # (H, N)
     real, u = [], env.unwrapped
     for j, frame in enumerate(replay["obs"].numpy()[ends]):
         env.reset(seed=j)
@@ -116,7 +112,7 @@ def main():
     ends = rng.integers(a.seq_len, len(replay["obs"]), 2000)
     labels = approach_labels(replay["obs"].numpy()[ends])
     keep = labels.any(-1)
-    feats, labels = features(agent, replay, ends[keep]), torch.as_tensor(labels[keep])
+    feats, labels = torch.cat(last_states(agent, replay, ends[keep]), -1), torch.as_tensor(labels[keep])
     train, test = slice(0, len(feats) // 2), slice(len(feats) // 2, None)
     one_ball = env.unwrapped.num_balls == 1
 
@@ -149,14 +145,14 @@ def main():
     for update in range(flags.updates + 1):
         if update % 250 == 0:
             with torch.no_grad():
-                probs = agent.actor.dist(feats).probs
-            mode_ok = labels[torch.arange(len(labels)), probs.argmax(-1)].float().mean()
-            p_ok, entropy = (probs * labels).sum(-1).mean(), agent.actor.dist(feats).entropy().mean()
+                dist = agent.actor.dist(feats)
+            mode_ok = labels[torch.arange(len(labels)), dist.probs.argmax(-1)].float().mean()
+            p_ok, entropy = (dist.probs * labels).sum(-1).mean(), dist.entropy().mean()
             line = (f"update {update}: approach {mode_ok:.2f}, P(approaching move) {p_ok:.2f}, entropy "
                     f"{entropy:.2f}, return scale {agent.return_scale.item():.1f}")
             if one_ball:
                 line += ", reward per step imagined / real for the same actions %.3f / %.3f" % imagined_and_real_reward(
-                    agent, env, replay, ends[keep][:300], labels)
+                    agent, env, replay, ends[keep][:300])
             if update % 500 == 0:
                 line += (", real episodes (30): success / approach of the mode with mode actions %.2f / %.2f, "
                          "with sampled actions %.2f / %.2f" % (*real_success(agent, env, False),
