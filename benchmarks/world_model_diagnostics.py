@@ -9,7 +9,10 @@ reconstruction loss split into sprite pixels (any non-black pixel) and backgroun
 predicts along the actor's imagined rollouts (horizon 15) from windows of the last 5000 replay rows, beside the
 mean reward those rows really collected (a large gap: the actor exploits errors of the model); then 50 episodes
 with the mode action (as in evaluation) and 50 with sampled actions (as in training): the success rate and the
-fraction of steps on which the agent did not move (a wall, or a wrong ball bounced it back).
+fraction of steps on which the agent did not move (a wall, or a wrong ball bounced it back); last, along the
+sampled-action episodes, the reward head at each real step split by what the step did (collected a ball, completed
+a round, walked back onto the start cell, anything else): on the posterior after seeing the new frame, and on one
+step of the prior before it, which is all that imagination has (the share of 32 prior samples predicting > 1.5).
 """
 
 import os
@@ -77,19 +80,52 @@ def main(algo, path, windows=200, episodes=50):
 
     for explore in (False, True):  # evaluation's mode actions, then training's sampled actions
         still = steps = successes = 0
+        heads = {kind: [] for kind in EVENTS}  # (posterior reward, prior's share above 1.5) per kind of step
         for episode in range(episodes):
             obs, _ = env.reset(seed=10_000 + episode)
-            memory, done = agent.initial_state("cpu"), False
+            memory, done, start = agent.initial_state("cpu"), False, tuple(env.unwrapped.agent_cell)
             while not done:
                 with torch.no_grad():
                     action, memory_out = agent.act(torch.as_tensor(obs)[None], memory, explore=explore)
                 memory = (*memory_out, action) if algo == "dreamer" else memory_out  # dreamer's state is (h, z, a)
                 before = env.unwrapped.agent_cell
-                obs, _, terminated, truncated, info = env.step(module.to_env_action(action, env.action_space))
+                obs, r, terminated, truncated, info = env.step(module.to_env_action(action, env.action_space))
                 still, steps, done = still + (env.unwrapped.agent_cell == before), steps + 1, terminated or truncated
+                if explore:
+                    kind = ("ball" if info["progress"] else "round") if r > 0 else \
+                        "start" if tuple(env.unwrapped.agent_cell) == start else "other"
+                    heads[kind].append(reward_heads(algo, agent, memory, torch.as_tensor(obs)[None]))
             successes += info["success"]
         print(f"{'sampled' if explore else 'mode'}-action episodes ({episodes}): success {successes / episodes:.2f}, "
               f"the agent did not move on {still / steps:.2f} of the steps")
+    print("reward head along those sampled-action episodes: after seeing x_t+1 (posterior) | before it, one step "
+          "of the prior as in imagination (share of 32 prior samples above 1.5)")
+    for kind, text in EVENTS.items():
+        post, prior = np.array(heads[kind]).reshape(-1, 2).T
+        print(f"  {text} ({len(post)}): posterior mean {post.mean():.2f}, above 1.5: {(post > 1.5).mean():.2f} | "
+              f"prior above 1.5: {prior.mean():.2f}")
+
+
+EVENTS = {"ball": "steps that collected a ball (+3), round not complete", "round": "steps that completed a round (+3)",
+          "start": "steps back onto the start cell, no reward", "other": "all other steps"}
+
+
+@torch.no_grad()
+def reward_heads(algo, agent, memory, next_obs, samples=32):
+    """The reward head for the step just taken (memory holds a_t): on the posterior features of x_t+1, and the share
+    of `samples` one-step prior predictions (z_t+1 ~ p(z_t+1 | h_t+1), x_t+1 unseen) above 1.5."""
+    if algo == "dreamer":
+        h, z, action = memory
+        h_next, z_post, _, prior = agent.wm.rssm.obs_step(h, z, action, agent.wm.encoder(next_obs))
+    else:
+        tssm = agent.wm.tssm
+        h_next = agent.history_state(memory)  # the history now ends with the token [z_t, a_t]
+        z_post, prior = tssm.sample(tssm.post_net(agent.wm.encoder(next_obs))), tssm.prior_net(h_next)
+    rssm_or_tssm = agent.wm.rssm if algo == "dreamer" else agent.wm.tssm
+    z_prior = rssm_or_tssm.sample(prior.expand(samples, -1))
+    post = agent.wm.reward(torch.cat([h_next, z_post], -1)).item()
+    prior_r = agent.wm.reward(torch.cat([h_next.expand(samples, -1), z_prior], -1)).squeeze(-1)
+    return post, (prior_r > 1.5).float().mean().item()
 
 
 if __name__ == "__main__":

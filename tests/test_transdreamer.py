@@ -246,6 +246,27 @@ def test_symlog_critic_reads_values_through_symexp():
                                torch.full((3,), math.e - 1))
 
 
+@pytest.mark.parametrize("symlog_critic", [False, True])
+def test_critic_loss_regresses_the_lambda_return_or_its_symlog(symlog_critic):
+    # A model that pays r = 1 on every imagined step and never ends (continuation logit 50: d_t = gamma = 0.5), and a
+    # target critic that reads v = r / (1 - gamma) = 2 everywhere: every lambda-return is exactly 2. The online critic
+    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2 (plain) or symlog(2) = ln 3, and the weights
+    # w_t = gamma^t for t = 0..3 (real starts, which never end on this task) have the mean 1.875 / 4 = 0.46875.
+    agent, batch = _agent_and_batch(gamma=0.5, symlog_critic=symlog_critic)
+    _, _, states = agent.world_model_loss(batch)
+    with torch.no_grad():
+        for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
+                           (agent.target_critic, math.log(3) if symlog_critic else 2.0)):
+            head[-1].weight.zero_()
+            head[-1].bias.fill_(bias)
+    start = agent.start_states(states, batch, np.random.default_rng(0))
+    assert start["cont"].eq(1).all()
+    _, critic_loss, metrics = agent.behaviour_loss(start)
+    y = math.log(3) if symlog_critic else 2.0
+    assert metrics["imag_return"] == pytest.approx(2.0, rel=1e-5)
+    assert critic_loss.item() == pytest.approx(0.46875 * 0.5 * y ** 2, rel=1e-5)
+
+
 def test_unimix_keeps_every_action_possible_and_the_mode():
     actor = td.Actor(3, 4, 8, discrete=True, unimix=0.01)
     with torch.no_grad():
