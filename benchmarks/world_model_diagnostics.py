@@ -101,7 +101,9 @@ def main(algo, path, windows=200, episodes=50):
     print("reward head along those sampled-action episodes: after seeing x_t+1 (posterior) | before it, one step "
           "of the prior as in imagination (share of 32 prior samples above 1.5)")
     for kind, text in EVENTS.items():
-        post, prior = np.array(heads[kind]).reshape(-1, 2).T
+        if not heads[kind]:  # e.g. no ball short of a round with 1 ball
+            continue
+        post, prior = np.array(heads[kind]).T
         print(f"  {text} ({len(post)}): posterior mean {post.mean():.2f}, above 1.5: {(post > 1.5).mean():.2f} | "
               f"prior above 1.5: {prior.mean():.2f}")
 
