@@ -123,8 +123,8 @@ def reward_heads(algo, agent, memory, next_obs, samples=32):
         tssm = agent.wm.tssm
         h_next = agent.history_state(memory)  # the history now ends with the token [z_t, a_t]
         z_post, prior = tssm.sample(tssm.post_net(agent.wm.encoder(next_obs))), tssm.prior_net(h_next)
-    rssm_or_tssm = agent.wm.rssm if algo == "dreamer" else agent.wm.tssm
-    z_prior = rssm_or_tssm.sample(prior.expand(samples, -1))
+    core = agent.wm.rssm if algo == "dreamer" else agent.wm.tssm  # both sample z from prior statistics
+    z_prior = core.sample(prior.expand(samples, -1))
     post = agent.wm.reward(torch.cat([h_next, z_post], -1)).item()
     prior_r = agent.wm.reward(torch.cat([h_next.expand(samples, -1), z_prior], -1)).squeeze(-1)
     return post, (prior_r > 1.5).float().mean().item()
