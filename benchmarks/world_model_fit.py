@@ -77,14 +77,15 @@ def main():
     p.add_argument("--steps", type=int, default=40_000, help="random-policy steps in the training replay")
     p.add_argument("--every", type=int, default=500, help="updates between reports")
     p.add_argument("--threads", type=int, default=0)
-    p.add_argument("flags", nargs="*", help="after --: flags for the script (model sizes, KL, learning rate)")
-    o = p.parse_args()
+    argv = sys.argv[1:]
+    split = argv.index("--") if "--" in argv else len(argv)  # after --: the script's own flags (sizes, KL, rates)
+    o = p.parse_args(argv[:split])
     if o.updates < 1 or o.steps < 1000 or o.every < 1:
         sys.exit("--updates and --every must be positive, --steps at least 1000")
     if o.threads:
         torch.set_num_threads(o.threads)
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[o.algo]
-    args = module.parse_args(o.flags)
+    args = module.parse_args(argv[split + 1:])
     if args.env_id != "HiddenOrderBalls-v0":
         sys.exit("world_model_fit.py reads HiddenOrderBalls-v0's reward events: --env-id must be HiddenOrderBalls-v0")
     torch.manual_seed(args.seed)
