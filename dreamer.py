@@ -82,6 +82,7 @@ import envs
 class Args:
     env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
     num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
+    view: str = "full"  # HiddenOrderBalls-v0 only: full (top-down grid) | egocentric (7x7 around the agent)
     seed: int = 0  # seeds random, numpy, torch, the env and its action space
     device: str = "auto"  # auto | cpu | cuda
     total_steps: int = 40_000  # environment steps
@@ -90,6 +91,7 @@ class Args:
     train_every: int = 5  # environment steps per update
     batch_size: int = 16  # sequences per update (B)
     seq_len: int = 32  # steps per sequence (T)
+    reward_windows: float = 0.0  # share of each batch's windows drawn to hold a nonzero reward (sparse tasks)
     deter: int = 128  # GRU state size
     stoch: int = 16  # latent variables (DreamerV2: 32)
     classes: int = 16  # classes per latent variable (categorical latents; DreamerV2: 32)
@@ -143,11 +145,14 @@ def validate(args):
             raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     if args.kl_free < 0 or args.kl_scale < 0 or args.actor_entropy < 0:
         raise ValueError("--kl-free, --kl-scale and --actor-entropy must be non-negative")
+    if not 0 <= args.reward_windows <= 1:
+        raise ValueError(f"--reward-windows must be in [0, 1], got {args.reward_windows}")
     if not 0 <= args.actor_unimix < 1:
         raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
     if args.cem_top > args.cem_candidates:
         raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates ({args.cem_candidates})")
-    choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda")}
+    choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda"),
+               "view": ("full", "egocentric")}
     for name, allowed in choices.items():
         if getattr(args, name) not in allowed:
             raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
@@ -562,8 +567,15 @@ class Replay:
             self.data[k][self.size] = v
         self.size += 1
 
-    def sample(self, batch_size, seq_len, rng, device):
+    def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
+        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
+        paying = np.flatnonzero(self.data["reward"][:self.size])
+        n = int(round(reward_share * batch_size)) if len(paying) else 0
+        if n:
+            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # the paying row lands anywhere in the window
+            starts[:n] = np.clip(rows, 0, self.size - seq_len)
         idx = starts[:, None] + np.arange(seq_len)  # (B, T)
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
 
@@ -597,7 +609,7 @@ def as_obs(obs):
 
 
 def env_kwargs(args):
-    return {"num_balls": args.num_balls} if args.env_id == "HiddenOrderBalls-v0" else {}
+    return {"num_balls": args.num_balls, "view": args.view} if args.env_id == "HiddenOrderBalls-v0" else {}
 
 
 def evaluate(agent, env, episodes, device, seed):
@@ -771,7 +783,8 @@ def main(args):
 
         if replay.size >= args.prefill and step % args.train_every == 0:
             for _ in range(args.pretrain if agent.updates == 0 else 1):
-                metrics = agent.update(replay.sample(args.batch_size, args.seq_len, rng, device))
+                batch = replay.sample(args.batch_size, args.seq_len, rng, device, args.reward_windows)
+                metrics = agent.update(batch)
         wall = wall0 + time.time() - start
         if step % args.eval_every == 0 or step == args.total_steps:
             eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)

@@ -89,10 +89,12 @@ def main():
     if args.env_id != "HiddenOrderBalls-v0":
         sys.exit("world_model_fit.py reads HiddenOrderBalls-v0's reward events: --env-id must be HiddenOrderBalls-v0")
     torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    train, _ = random_replay(module, args, o.steps, seed=args.seed)
-    test, kinds = random_replay(module, args, 300 * 100, seed=args.seed + 1_000_000)  # 300 fresh episodes
     T = args.seq_len
+    rng = np.random.default_rng(args.seed)
+    train, train_kinds = random_replay(module, args, o.steps, seed=args.seed)
+    train_rows = np.arange(T, train.size)
+    train_paying = train_rows[np.isin(train_kinds[train_rows], ["ball", "round"])]
+    test, kinds = random_replay(module, args, 300 * 100, seed=args.seed + 1_000_000)  # 300 fresh episodes
     rows = np.arange(T, test.size)
     ends = {k: rows[kinds[rows] == k] for k in KINDS}
     for kind in ("start", "other"):
@@ -102,14 +104,17 @@ def main():
     agent = (dreamer.Dreamer if o.algo == "dreamer" else transdreamer.TransDreamer)(
         train.data["obs"].shape[1:], 4, True, args)
     start = time.time()
+    share = getattr(args, "reward_windows", 0.0)  # windows drawn to hold a paying row (--reward-windows)
     for update in range(1, o.updates + 1):
-        loss, metrics, _ = agent.world_model_loss(train.sample(args.batch_size, T, rng, "cpu"))
+        loss, metrics, _ = agent.world_model_loss(train.sample(args.batch_size, T, rng, "cpu", share))
         agent._step("model", loss, agent.wm)
         if update % o.every == 0 or update == o.updates:
             parts = []
             for kind, e in ends.items():
                 post, prior = reward_heads(agent, o.algo, test, e, T)
                 parts.append(f"{kind} {post.mean():.2f}/{(post > 1.5).mean():.2f}/{prior.mean():.2f}")
+            post, prior = reward_heads(agent, o.algo, train, train_paying, T)  # the same, on its own replay
+            parts.append(f"replay's paying steps {post.mean():.2f}/{(post > 1.5).mean():.2f}/{prior.mean():.2f}")
             print(f"update {update} ({time.time() - start:.0f} s) model loss {metrics['model_loss']:.2f} | "
                   "posterior mean/above 1.5/prior above 1.5: " + " | ".join(parts), flush=True)
 

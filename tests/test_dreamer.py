@@ -294,6 +294,22 @@ def test_replay_rows_align_actions_with_observations():
     np.testing.assert_array_equal(batch["cont"][0], [1, 1, 0])
 
 
+def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
+    replay = dreamer.Replay(1000, (1,), np.float32, 2)
+    for t in range(1000):
+        replay.add([float(t)], [1, 0], 3.0 if t in (100, 700) else 0.0, 1.0, float(t == 0))
+    batch = replay.sample(8, 16, np.random.default_rng(0), "cpu", reward_share=0.5)
+    paying = (batch["reward"] > 0).any(1)
+    assert paying[:4].all()  # 4 of the 8 windows are drawn around row 100 or row 700
+    starts = batch["obs"][:4, 0, 0].numpy()
+    assert all(85 <= s <= 100 or 685 <= s <= 700 for s in starts)
+    uniform = replay.sample(8, 16, np.random.default_rng(0), "cpu")
+    expected = np.random.default_rng(0).integers(0, 1000 - 16 + 1, 8)  # the draw without the option
+    np.testing.assert_array_equal(uniform["obs"][:, 0, 0].numpy(), expected)
+    np.testing.assert_array_equal(replay.sample(8, 16, np.random.default_rng(0), "cpu", 0.0)["obs"],
+                                  uniform["obs"])
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # acting, planning, checkpoints, main
 # ---------------------------------------------------------------------------------------------------------------
@@ -371,7 +387,8 @@ def test_open_loop_prediction_shapes():
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--planner", "foo"], "--planner"), (["--total-steps", "-5"], "--total-steps"),
                                        (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma"),
-                                       (["--kl-scale", "-1"], "--kl-scale")])
+                                       (["--kl-scale", "-1"], "--kl-scale"),
+                                       (["--reward-windows", "1.5"], "--reward-windows")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         dreamer.parse_args(argv)
