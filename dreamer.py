@@ -54,6 +54,12 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
    `benchmarks/actor_in_frozen_model.py`, which also trains a fresh actor inside a frozen model). DreamerV3's
    return normalisation is a flag, off by default: this task's rare farms (a ball next to the start pays on every
    step) blow its scale up to 30 and more.
+ - `--reward-windows p` draws a share p of each batch's windows around a row with a nonzero reward (the paper:
+   uniform windows, p = 0). With HiddenOrderBalls' few hundred +3 steps in 40k, uniform windows taught the prior
+   none of them even on its own replay (benchmarks/world_model_fit.py); with dense rewards it is nearly uniform.
+ - `--view egocentric` gives HiddenOrderBalls the paper's 7x7 agent-centred view instead of the full grid: walking
+   into a ball is then the same few pixels next to the centre wherever it happens, which the prior learns from
+   random data where it does not on the full grid (see the README).
  - CEM defaults are scaled down from PlaNet's 12 x 1000 candidates x 10 iterations to 12 x 200 x 5.
 """
 

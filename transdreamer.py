@@ -47,6 +47,8 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
  - Entropy bonus 3e-2 by default (DreamerV2: 1e-3 for Atari; the InvertedPendulum benchmarks pass 3e-3) and
    DreamerV3's unimix, as in dreamer.py (its docstring gives the measurements behind both).
  - The image decoder is dreamer.py's (a linear layer onto a half-resolution grid, one transposed conv, one conv).
+ - `--reward-windows p` (a share p of each batch's windows drawn around a nonzero reward; the paper: uniform) and
+   `--view egocentric` (HiddenOrderBalls' 7x7 agent-centred view, the paper's partial view), as in dreamer.py.
 """
 
 import argparse
@@ -74,6 +76,7 @@ import envs
 class Args:
     env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
     num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
+    view: str = "full"  # HiddenOrderBalls-v0 only: full (top-down grid) | egocentric (7x7 around the agent)
     seed: int = 0  # seeds random, numpy, torch, the env and its action space
     device: str = "auto"  # auto | cpu | cuda
     total_steps: int = 40_000  # environment steps
@@ -82,6 +85,7 @@ class Args:
     train_every: int = 5  # environment steps per update
     batch_size: int = 16  # sequences per update (B)
     seq_len: int = 32  # steps per sequence (T)
+    reward_windows: float = 0.0  # share of each batch's windows drawn to hold a nonzero reward (sparse tasks)
     deter: int = 128  # transformer width (the deterministic state h)
     n_layer: int = 2  # transformer blocks
     n_head: int = 4  # attention heads
@@ -142,8 +146,11 @@ def validate(args):
             raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(args, name)}")
     if not 0 <= args.actor_unimix < 1:
         raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
-    if args.device not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"--device must be one of auto, cpu, cuda, got {args.device!r}")
+    if not 0 <= args.reward_windows <= 1:
+        raise ValueError(f"--reward-windows must be in [0, 1], got {args.reward_windows}")
+    for name, allowed in {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}.items():
+        if getattr(args, name) not in allowed:
+            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     if args.env_id not in gym.registry:
         raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
                          f"InvertedPendulum-v5 or Pendulum-v1")
@@ -567,8 +574,15 @@ class Replay:
             self.data[k][self.size] = v
         self.size += 1
 
-    def sample(self, batch_size, seq_len, rng, device):
+    def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
+        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
+        paying = np.flatnonzero(self.data["reward"][:self.size])
+        n = int(round(reward_share * batch_size)) if len(paying) else 0
+        if n:
+            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # the paying row lands anywhere in the window
+            starts[:n] = np.clip(rows, 0, self.size - seq_len)
         idx = starts[:, None] + np.arange(seq_len)  # (B, T)
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
 
@@ -602,7 +616,7 @@ def as_obs(obs):
 
 
 def env_kwargs(args):
-    return {"num_balls": args.num_balls} if args.env_id == "HiddenOrderBalls-v0" else {}
+    return {"num_balls": args.num_balls, "view": args.view} if args.env_id == "HiddenOrderBalls-v0" else {}
 
 
 def evaluate(agent, env, episodes, device, seed):
@@ -775,7 +789,8 @@ def main(args):
 
         if replay.size >= args.prefill and step % args.train_every == 0:
             for _ in range(args.pretrain if agent.updates == 0 else 1):
-                metrics = agent.update(replay.sample(args.batch_size, args.seq_len, rng, device), rng)
+                batch = replay.sample(args.batch_size, args.seq_len, rng, device, args.reward_windows)
+                metrics = agent.update(batch, rng)
         wall = wall0 + time.time() - start
         if step % args.eval_every == 0 or step == args.total_steps:
             eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)

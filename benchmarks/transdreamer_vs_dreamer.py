@@ -6,13 +6,14 @@
 
 TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
 (InvertedPendulum-v5). Each run writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and copies its metrics to
-docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot`
-draws success (or return) against steps and minutes for every saved run, with a random policy's level (500
-episodes) as a dotted line, and prints the final table. Extra flags
-go to the algorithm's script (e.g. --seed 1 --total-steps 20000 --threads 1). `frames` loads both runs' final
-checkpoints, walks one HiddenOrderBalls episode with a scripted policy (the wrong ball first, then the hidden
-order) and draws the real frames over each model's open-loop prediction (5 frames observed, the rest imagined
-from the same actions): docs/compare_{task}_frames.png.
+docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot` draws
+success (or return) against steps and minutes for every saved run, with a random policy's level (500 episodes) as a
+dotted line, and prints the final table. Extra flags go to the algorithm's script (e.g. --seed 1 --total-steps
+20000 --threads 1), except `--tag NAME`, which names the run's folder and CSV {algo}_{NAME}_seed{seed} so that two
+settings of one seed do not collide. `frames` loads both runs' final checkpoints, walks one HiddenOrderBalls
+episode with a scripted policy (the wrong ball first, then the hidden order) and draws the real frames over each
+model's open-loop prediction (5 frames observed, the rest imagined from the same actions):
+docs/compare_{task}_frames.png.
 """
 
 import csv
@@ -41,11 +42,17 @@ def run(algo, task, extra):
         import dreamer as module
     else:
         sys.exit(f"unknown algorithm {algo!r}: transdreamer or dreamer")
+    tag = ""
+    if "--tag" in extra:
+        i = extra.index("--tag")
+        if i + 1 == len(extra):
+            sys.exit("--tag needs a name")
+        tag, extra = "_" + extra[i + 1], extra[:i] + extra[i + 2:]
     args = module.parse_args(TASKS[task] + ["--save-figures"] + extra)
-    args.run_dir = args.run_dir or f"runs/bench_{algo}_{task}_seed{args.seed}"
+    args.run_dir = args.run_dir or f"runs/bench_{algo}{tag}_{task}_seed{args.seed}"
     result = module.main(args)
     os.makedirs(DOCS, exist_ok=True)
-    stem = os.path.join(DOCS, f"compare_{task}_{algo}_seed{args.seed}")
+    stem = os.path.join(DOCS, f"compare_{task}_{algo}{tag}_seed{args.seed}")
     shutil.copy(os.path.join(args.run_dir, "metrics.csv"), stem + ".csv")
     shutil.copy(os.path.join(args.run_dir, "open_loop.png"), stem + "_open_loop.png")
     print(result)

@@ -11,8 +11,10 @@ updates it reads the reward head on 300 fresh random-policy episodes that the re
 of a window ending on each step, split by what the step did: collected a ball (round not complete), completed a
 round, walked back onto the start cell without reward, anything else (at most 300 of each of the last two, drawn
 at random). Twice: on the posterior (the new frame seen) and on one step of the prior (the frame not seen, as in
-imagination; the share of 32 prior samples whose reward is above 1.5). An actor can only learn to collect balls
-from a model whose prior column is high on the two paying rows and low on the others.
+imagination; the share of 32 prior samples whose reward is above 1.5). The last column reads the same on the
+paying steps of the training replay itself (fitting them, as against generalising to fresh ones). An actor can only
+learn to collect balls from a model whose prior is high on the paying steps of fresh episodes and low on the others.
+The measured runs are in docs/world_model_fit_dreamer.txt.
 """
 
 import argparse

@@ -343,6 +343,12 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
     assert [int(r["step"]) for r in rows] == [80, 160, 240]
 
 
+def test_egocentric_view_with_reward_windows_runs(tmp_path):
+    out = dreamer.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", view="egocentric", reward_windows=0.5,
+                                     total_steps=400, eval_every=400, log_every=400))  # 3x14x14 frames
+    assert np.isfinite(out["model_loss"]) and np.isfinite(out["actor_loss"])
+
+
 def test_checkpoint_round_trip_and_resume(tmp_path):
     args = _tiny_main_args(tmp_path, save_figures=True)
     dreamer.main(args)
@@ -387,7 +393,7 @@ def test_open_loop_prediction_shapes():
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--planner", "foo"], "--planner"), (["--total-steps", "-5"], "--total-steps"),
                                        (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma"),
-                                       (["--kl-scale", "-1"], "--kl-scale"),
+                                       (["--kl-scale", "-1"], "--kl-scale"), (["--view", "side"], "--view"),
                                        (["--reward-windows", "1.5"], "--reward-windows")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):

@@ -303,6 +303,17 @@ def test_acting_keeps_the_last_context_tokens():
     assert history.shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
 
 
+def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
+    replay = td.Replay(1000, (1,), np.float32, 2)
+    for t in range(1000):
+        replay.add([float(t)], [1, 0], 3.0 if t in (100, 700) else 0.0, 1.0, float(t == 0))
+    batch = replay.sample(8, 16, np.random.default_rng(0), "cpu", reward_share=0.5)
+    assert (batch["reward"] > 0).any(1)[:4].all()  # 4 of the 8 windows are drawn around row 100 or row 700
+    assert all(85 <= s <= 100 or 685 <= s <= 700 for s in batch["obs"][:4, 0, 0].numpy())
+    expected = np.random.default_rng(0).integers(0, 1000 - 16 + 1, 8)  # the draw without the option
+    np.testing.assert_array_equal(replay.sample(8, 16, np.random.default_rng(0), "cpu")["obs"][:, 0, 0], expected)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # main, checkpoints, flags
 # ---------------------------------------------------------------------------------------------------------------
@@ -333,6 +344,12 @@ def test_open_loop_prediction_follows_a_given_plan():
     expected = [obs] + [env.step(a)[0] for a in plan]
     assert real.shape == pred.shape == (len(plan) + 1, 3, 16, 16) and pred.dtype == np.uint8
     assert np.array_equal(real, np.stack(expected))
+
+
+def test_egocentric_view_with_reward_windows_runs(tmp_path):
+    out = td.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", view="egocentric", reward_windows=0.5,
+                                     total_steps=400, eval_every=400, log_every=400))  # 3x14x14 frames
+    assert np.isfinite(out["model_loss"]) and np.isfinite(out["actor_loss"])
 
 
 def test_checkpoint_round_trip_and_resume(tmp_path):
@@ -368,7 +385,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--horizon", "40"], "--horizon"), (["--total-steps", "-5"], "--total-steps"),
                                        (["--deter", "30", "--n-head", "4"], "--deter"),
-                                       (["--gamma", "1.5"], "--gamma")])
+                                       (["--gamma", "1.5"], "--gamma"), (["--view", "side"], "--view"),
+                                       (["--reward-windows", "-0.5"], "--reward-windows")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         td.parse_args(argv)
