@@ -9,7 +9,8 @@ Reference implementation checked against: danijar/dreamerv2 (`dreamerv2/agent.py
 Implementation details:
  1. Replay stores one row per env step: observation x_t, the action a_{t-1} that led to it, the reward r_t
     received on arriving, the continuation flag c_t (0 after a termination) and is_first_t. Windows of T steps are
-    sampled uniformly from the whole stream; at rows with is_first the recurrent state is reset to zeros.
+    sampled from the whole stream (uniformly, or half of them around a nonzero reward: `--reward-windows`, see
+    the deviations); at rows with is_first the recurrent state is reset to zeros.
  2. Encoder: a CNN for uint8 images (scaled to [0, 1], padded to a multiple of 8, bias-free convs, LayerNorm on the
     output) or an MLP for vectors.
  3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z is 32 variables
@@ -88,7 +89,7 @@ import envs
 class Args:
     env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
     num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
-    view: str = "full"  # HiddenOrderBalls-v0 only: full (top-down grid) | egocentric (7x7 around the agent)
+    view: str = "egocentric"  # HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full
     seed: int = 0  # seeds random, numpy, torch, the env and its action space
     device: str = "auto"  # auto | cpu | cuda
     total_steps: int = 40_000  # environment steps
@@ -97,7 +98,7 @@ class Args:
     train_every: int = 5  # environment steps per update
     batch_size: int = 16  # sequences per update (B)
     seq_len: int = 32  # steps per sequence (T)
-    reward_windows: float = 0.0  # share of each batch's windows drawn to hold a nonzero reward (sparse tasks)
+    reward_windows: float = 0.5  # share of each batch's windows drawn to hold a nonzero reward (paper: 0)
     deter: int = 128  # GRU state size
     stoch: int = 16  # latent variables (DreamerV2: 32)
     classes: int = 16  # classes per latent variable (categorical latents; DreamerV2: 32)

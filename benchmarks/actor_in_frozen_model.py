@@ -3,9 +3,10 @@
     python benchmarks/actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2] [--return-norm]
         [--symlog-critic] [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
 
-CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 (its world model and its replay), e.g. the one that
-`python dreamer.py --num-balls 1 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3
---return-norm --run-dir runs/balls1` writes. First, an MLP of the actor's size is trained by supervised learning on
+CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 with the full view (its world model and its replay; the
+labels are read off full-grid frames), e.g. the one that `python dreamer.py --num-balls 1 --view full
+--reward-windows 0 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3 --return-norm
+--run-dir runs/balls1` writes. First, an MLP of the actor's size is trained by supervised learning on
 the model's features of replay states to pick a move towards ball 0 (agent and ball read off the frame): its
 held-out accuracy says whether the features carry what the actor needs. Then a fresh actor and critic (with the
 behaviour flags given here, the rest from the checkpoint) are trained only in imagination from the replay's
@@ -104,6 +105,8 @@ def main():
     torch.set_num_threads(flags.threads)
     _, agent, env, state = load_agent("dreamer", flags.checkpoint)
     a = agent.args
+    if a.view != "full":
+        sys.exit(f"{flags.checkpoint}: view {a.view!r}; this check reads cells off full-grid frames (--view full)")
     for name in ("actor_entropy", "actor_lr", "actor_unimix", "return_norm", "gamma", "symlog_critic"):
         if getattr(flags, name) is not None:
             setattr(a, name, getattr(flags, name))

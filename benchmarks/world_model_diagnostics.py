@@ -33,7 +33,7 @@ def load_agent(algo, path):
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
     cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
     state = torch.load(path, map_location="cpu", weights_only=True)
-    args = module.Args(**state["args"])
+    args = module.Args(**{"view": "full", **state["args"]})  # checkpoints without a view predate it: full grid
     env = envs.make_env(args.env_id, **module.env_kwargs(args))
     agent = cls(env.observation_space.shape, env.action_space.n, True, args)
     agent.load_state_dict(state["agent"])

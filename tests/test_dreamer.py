@@ -354,7 +354,7 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     dreamer.main(args)
     run = tmp_path / "run"
     assert (run / "open_loop.png").exists()
-    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(args))
     agents = []
     for _ in range(2):
         agent = dreamer.Dreamer(env.observation_space.shape, 4, True, args)
@@ -380,14 +380,14 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
 
 def test_open_loop_prediction_shapes():
     agent, _ = _agent_and_batch()
-    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(agent.args))  # the default egocentric view
     real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=0, context=3, steps=10)
-    assert real.shape == pred.shape == (10, 3, 16, 16) and pred.dtype == np.uint8
+    assert real.shape == pred.shape == (10, 3, 14, 14) and pred.dtype == np.uint8  # 7 x 7 cells of 2 x 2 pixels
     plan = [1, 1, 2, 0, 3, 3]  # given env actions: the real frames are the env's own under that plan
     real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
     obs, _ = env.reset(seed=4)
     expected = [obs] + [env.step(a)[0] for a in plan]
-    assert real.shape == pred.shape == (len(plan) + 1, 3, 16, 16) and np.array_equal(real, np.stack(expected))
+    assert real.shape == pred.shape == (len(plan) + 1, 3, 14, 14) and np.array_equal(real, np.stack(expected))
 
 
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
