@@ -1,7 +1,7 @@
 """TransDreamer against Dreamer at the same environment-step budget: the paper's memory question at laptop scale.
 
     python benchmarks/transdreamer_vs_dreamer.py run ALGO TASK [flags]   # ALGO: transdreamer | dreamer
-    python benchmarks/transdreamer_vs_dreamer.py plot TASK              # all saved runs of TASK in one figure
+    python benchmarks/transdreamer_vs_dreamer.py plot TASK [TAG]        # saved runs of TASK (with TAG) in one figure
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
 TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
@@ -79,7 +79,7 @@ def random_policy(task, episodes=500):
     return float(np.mean(returns)), float(np.mean(successes))
 
 
-def plot(task):
+def plot(task, tag=""):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,7 +90,7 @@ def plot(task):
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     print("| run | env steps | minutes | eval return | eval success |")
     print("| --- | --- | --- | --- | --- |")
-    for path in sorted(glob.glob(os.path.join(DOCS, f"compare_{task}_*_seed*.csv"))):
+    for path in sorted(glob.glob(os.path.join(DOCS, f"compare_{task}_*{tag}*_seed*.csv"))):
         name = os.path.basename(path)[len(f"compare_{task}_"):-4]
         rows = [r for r in csv.DictReader(open(path)) if r["eval_return"] != ""]
         style = "o-" if name.startswith("transdreamer") else "s--"
@@ -109,10 +109,11 @@ def plot(task):
         ax.grid(alpha=0.3)
         ax.locator_params(axis="x", nbins=5)
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"TransDreamer vs Dreamer: {task}", fontsize=9)
+    fig.suptitle(f"TransDreamer vs Dreamer: {task} {tag}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(os.path.join(DOCS, f"compare_{task}.png"), dpi=110)
-    print(f"wrote docs/compare_{task}.png")
+    out = f"compare_{task}{'_' + tag if tag else ''}.png"
+    fig.savefig(os.path.join(DOCS, out), dpi=110)
+    print(f"wrote docs/{out}")
 
 
 def scripted_plan(env, seed, steps=40):
@@ -170,8 +171,8 @@ def frames(task, seed=0):
 if __name__ == "__main__":
     if len(sys.argv) >= 4 and sys.argv[1] == "run":
         run(sys.argv[2], sys.argv[3], sys.argv[4:])
-    elif len(sys.argv) == 3 and sys.argv[1] == "plot":
-        plot(sys.argv[2])
+    elif len(sys.argv) in (3, 4) and sys.argv[1] == "plot":
+        plot(*sys.argv[2:])
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
         frames(sys.argv[2], int(sys.argv[3]) if len(sys.argv) == 4 else 0)
     else:
