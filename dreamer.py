@@ -58,6 +58,8 @@ Deviations from the paper and the reference code (all for a 2-core CPU):
  - `--reward-windows p` draws a share p of each batch's windows around a row with a nonzero reward (the paper:
    uniform windows, p = 0). With HiddenOrderBalls' few hundred +3 steps in 40k, uniform windows taught the prior
    none of them even on its own replay (benchmarks/world_model_fit.py); with dense rewards it is nearly uniform.
+   The price: where an outcome is a guess (a first ball while the order is unknown pays half of the time),
+   windows chosen for their reward over-represent the paying outcome, so the model is optimistic there.
  - `--view egocentric` gives HiddenOrderBalls the paper's 7x7 agent-centred view instead of the full grid: walking
    into a ball is then the same few pixels next to the centre wherever it happens, which the prior learns from
    random data where it does not on the full grid (see the README).
