@@ -106,9 +106,9 @@ def main():
     agent = (dreamer.Dreamer if o.algo == "dreamer" else transdreamer.TransDreamer)(
         train.data["obs"].shape[1:], 4, True, args)
     start = time.time()
-    share = getattr(args, "reward_windows", 0.0)  # windows drawn to hold a paying row (--reward-windows)
     for update in range(1, o.updates + 1):
-        loss, metrics, _ = agent.world_model_loss(train.sample(args.batch_size, T, rng, "cpu", share))
+        batch = train.sample(args.batch_size, T, rng, "cpu", args.reward_windows)  # --reward-windows of the script
+        loss, metrics, _ = agent.world_model_loss(batch)
         agent._step("model", loss, agent.wm)
         if update % o.every == 0 or update == o.updates:
             parts = []

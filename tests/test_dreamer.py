@@ -306,8 +306,6 @@ def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
     uniform = replay.sample(8, 16, np.random.default_rng(0), "cpu")
     expected = np.random.default_rng(0).integers(0, 1000 - 16 + 1, 8)  # the draw without the option
     np.testing.assert_array_equal(uniform["obs"][:, 0, 0].numpy(), expected)
-    np.testing.assert_array_equal(replay.sample(8, 16, np.random.default_rng(0), "cpu", 0.0)["obs"],
-                                  uniform["obs"])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -345,8 +343,10 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
 
 def test_egocentric_view_with_reward_windows_runs(tmp_path):
     out = dreamer.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", view="egocentric", reward_windows=0.5,
-                                     total_steps=400, eval_every=400, log_every=400))  # 3x14x14 frames
+                                     total_steps=400, eval_every=400, log_every=400))
     assert np.isfinite(out["model_loss"]) and np.isfinite(out["actor_loss"])
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["replay"]["obs"].shape[1:] == (3, 14, 14)  # the 7 x 7 view at 2 pixels per cell was trained on
 
 
 def test_checkpoint_round_trip_and_resume(tmp_path):

@@ -348,8 +348,10 @@ def test_open_loop_prediction_follows_a_given_plan():
 
 def test_egocentric_view_with_reward_windows_runs(tmp_path):
     out = td.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", view="egocentric", reward_windows=0.5,
-                                     total_steps=400, eval_every=400, log_every=400))  # 3x14x14 frames
+                                     total_steps=400, eval_every=400, log_every=400))
     assert np.isfinite(out["model_loss"]) and np.isfinite(out["actor_loss"])
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["replay"]["obs"].shape[1:] == (3, 14, 14)  # the 7 x 7 view at 2 pixels per cell was trained on
 
 
 def test_checkpoint_round_trip_and_resume(tmp_path):
