@@ -23,7 +23,9 @@ Implementation details:
     that every imagined position is one the transformer was trained on; the real tokens before t (same episode)
     are the context. Each imagined step appends one token [z, a] (prior sample, actor action) and reads h from
     the output; a key-value cache makes each step cost one token (`cache=False` recomputes the whole sequence
-    every step, as the reference does; both give the same states).
+    every step, as the reference does; with the same weights both give the same states). The context's h and
+    keys and values are recomputed (no gradient) after the world model's step, so that history and imagined
+    tokens come from the same weights, as in the reference.
  7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
     REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic;
     DreamerV3's 1% unimix for discrete policies and, as flags, its return normalisation (`--return-norm`) and a
@@ -76,7 +78,7 @@ import envs
 class Args:
     env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
     num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
-    view: str = "full"  # HiddenOrderBalls-v0 only: full (top-down grid) | egocentric (7x7 around the agent)
+    view: str = "egocentric"  # HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full
     seed: int = 0  # seeds random, numpy, torch, the env and its action space
     device: str = "auto"  # auto | cpu | cuda
     total_steps: int = 40_000  # environment steps
@@ -85,7 +87,7 @@ class Args:
     train_every: int = 5  # environment steps per update
     batch_size: int = 16  # sequences per update (B)
     seq_len: int = 32  # steps per sequence (T)
-    reward_windows: float = 0.0  # share of each batch's windows drawn to hold a nonzero reward (sparse tasks)
+    reward_windows: float = 0.5  # share of each batch's windows drawn to hold a nonzero reward (paper: 0)
     deter: int = 128  # transformer width (the deterministic state h)
     n_layer: int = 2  # transformer blocks
     n_head: int = 4  # attention heads
@@ -271,14 +273,19 @@ class TSSM(nn.Module):
     def observe(self, embed, prev_action, is_first, sample=True):
         """A window in parallel: embed (B, T, E), prev_action (B, T, A) (a_{t-1}), is_first (B, T).
         Returns h (B, T, d), z, post and prior logits (B, T, z_dim)."""
-        B, T = embed.shape[:2]
         post = self.post_net(embed)
         z = self.sample(post, mode=not sample)
+        states = self.context(z, prev_action, is_first)
+        return {**states, "z": z, "post": post, "prior": self.prior_net(states["h"])}
+
+    def context(self, z, prev_action, is_first):
+        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its tokens."""
+        B, T = z.shape[:2]
         tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t] for t < T - 1
-        pos = torch.arange(T - 1, device=embed.device).expand(B, -1)
+        pos = torch.arange(T - 1, device=z.device).expand(B, -1)
         out, kv = self.transformer(tokens, pos, episode_mask(is_first[:, :-1]))  # out[t] = h_{t+1}
         h = torch.cat([torch.zeros_like(out[:, :1]), out], 1) * (1 - is_first[..., None])  # h_0 = 0; resets
-        return {"h": h, "z": z, "post": post, "prior": self.prior_net(h), "kv": kv}
+        return {"h": h, "kv": kv}
 
 
 def episode_mask(is_first):
@@ -428,8 +435,8 @@ class TransDreamer(nn.Module):
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
-        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and the
-        keys and values the training pass computed for it (the first C = T - 1 - H tokens: all a start can see)."""
+        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and its
+        keys and values in `states` (the first C = T - 1 - H tokens: all a start can see)."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -444,8 +451,9 @@ class TransDreamer(nn.Module):
 
         Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s + 1]). Step i
         appends [z, a] at position t + i and reads h_{t+i+1} from its output. With `cache` the keys and values of
-        the context (from the training pass) and of earlier imagined tokens are kept; without it the whole
-        sequence is recomputed every step (the reference's way); both give the same states.
+        the context (from `start`) and of earlier imagined tokens are kept; without it the whole sequence is
+        recomputed every step (the reference's way); both give the same states if `start` was computed with the
+        current weights, as update() does.
         Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
         K, C = start["z_hist"].shape[:2]
@@ -453,7 +461,7 @@ class TransDreamer(nn.Module):
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
         same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) same episode as the start
         key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # the real history
-        layers = start["kv"]  # the context's keys and values from the training pass
+        layers = start["kv"]  # the context's keys and values
         if not cache:
             context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d)
             ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), episode_mask(start["is_first"][:, :C])
@@ -522,6 +530,8 @@ class TransDreamer(nn.Module):
         """One training step: world model on the batch, then actor and critic from K imagined starts."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
+        with torch.no_grad():  # the context as the updated transformer sees it (the reference re-runs it too)
+            states.update(self.wm.tssm.context(states["z"], batch["prev_action"], batch["is_first"]))
         actor_loss, critic_loss, behaviour = self.behaviour_loss(self.start_states(states, batch, rng))
         self._step("actor", actor_loss, self.actor)
         self._step("critic", critic_loss, self.critic)

@@ -33,6 +33,7 @@ TASKS = {
                  "--eval-every", "2000", "--eval-episodes", "10", "--kl-scale", "1.0", "--kl-free", "1.0",
                  "--actor-entropy", "3e-3", "--reward-windows", "0"],
 }
+TASK_NAMES = {"balls3": "hidden_order_3balls", "balls2": "hidden_order_2balls", "pendulum": "pendulum"}
 
 
 def run(algo, task, extra):
@@ -51,8 +52,8 @@ def run(algo, task, extra):
     args = module.parse_args(TASKS[task] + ["--save-figures"] + extra)
     args.run_dir = args.run_dir or f"runs/bench_{algo}{tag}_{task}_seed{args.seed}"
     result = module.main(args)
-    os.makedirs(DOCS, exist_ok=True)
-    stem = os.path.join(DOCS, f"compare_{task}_{algo}{tag}_seed{args.seed}")
+    os.makedirs(os.path.join(DOCS, algo), exist_ok=True)
+    stem = os.path.join(DOCS, algo, f"{TASK_NAMES[task]}{tag}_seed{args.seed}")
     shutil.copy(os.path.join(args.run_dir, "metrics.csv"), stem + ".csv")
     shutil.copy(os.path.join(args.run_dir, "open_loop.png"), stem + "_open_loop.png")
     print(result)

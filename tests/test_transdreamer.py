@@ -165,6 +165,38 @@ def test_cached_imagination_equals_recomputation(env_id):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
+def test_update_imagines_from_a_context_recomputed_with_the_updated_weights():
+    # update() steps the world model, then imagines: the starts' h and cached keys and values must be those of the
+    # new weights, so that the cached imagination equals the reference's full recomputation after the step
+    agent, batch = _agent_and_batch(model_lr=1e-2)
+    seen = {}
+    behaviour_loss = agent.behaviour_loss
+
+    def spy(start):
+        seen["start"] = start
+        return behaviour_loss(start)
+
+    agent.behaviour_loss = spy
+    agent.update(batch, np.random.default_rng(1))
+    start = seen["start"]
+    with torch.no_grad():
+        z_window = start["z_hist"]  # (K, C, z_dim) real latents of each start's window
+        fresh = agent.wm.tssm.context(torch.cat([z_window, start["z"][:, None]], 1),
+                                      torch.cat([torch.zeros_like(start["a_hist"][:, :1]), start["a_hist"]], 1),
+                                      start["is_first"])
+        torch.testing.assert_close(start["h"], fresh["h"][torch.arange(len(start["t"])), start["t"]],
+                                   atol=1e-5, rtol=1e-5)
+        for (k, v), (k2, v2) in zip(start["kv"], fresh["kv"]):
+            torch.testing.assert_close(k, k2, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(v, v2, atol=1e-5, rtol=1e-5)
+        torch.manual_seed(2)
+        cached = agent.imagine(start, cache=True)
+        torch.manual_seed(2)
+        full = agent.imagine(start, cache=False)
+    for a, b in zip(cached, full):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
 class FixedAction:
     """A stand-in policy that always takes the given actions."""
 
@@ -337,18 +369,18 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
 
 def test_open_loop_prediction_follows_a_given_plan():
     agent, _ = _agent_and_batch()
-    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    env = envs.make_env("HiddenOrderBalls-v0", **td.env_kwargs(agent.args))  # the default egocentric view
     plan = [1, 1, 2, 0, 3, 3]
     real, pred = td.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
     obs, _ = env.reset(seed=4)
     expected = [obs] + [env.step(a)[0] for a in plan]
-    assert real.shape == pred.shape == (len(plan) + 1, 3, 16, 16) and pred.dtype == np.uint8
+    assert real.shape == pred.shape == (len(plan) + 1, 3, 14, 14) and pred.dtype == np.uint8  # 7 x 7 cells of 2 px
     assert np.array_equal(real, np.stack(expected))
 
 
-def test_egocentric_view_with_reward_windows_runs(tmp_path):
-    out = td.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", view="egocentric", reward_windows=0.5,
-                                     total_steps=400, eval_every=400, log_every=400))
+def test_default_egocentric_view_with_reward_windows_runs(tmp_path):
+    assert (td.Args().view, td.Args().reward_windows) == ("egocentric", 0.5)  # dreamer.py's task
+    out = td.main(_tiny_main_args(tmp_path, "HiddenOrderBalls-v0", total_steps=400, eval_every=400, log_every=400))
     assert np.isfinite(out["model_loss"]) and np.isfinite(out["actor_loss"])
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["replay"]["obs"].shape[1:] == (3, 14, 14)  # the 7 x 7 view at 2 pixels per cell was trained on
@@ -359,7 +391,7 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     td.main(args)
     run = tmp_path / "run"
     assert (run / "open_loop.png").exists()
-    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2)
+    env = envs.make_env("HiddenOrderBalls-v0", **td.env_kwargs(args))
     agents = []
     for _ in range(2):
         agent = td.TransDreamer(env.observation_space.shape, 4, True, args)
