@@ -87,53 +87,60 @@ import torch.nn.functional as F
 import envs
 
 
+def arg(default, help):
+    """A config field: its help text and default are what --help shows."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 @dataclass
 class Args:
-    env_id: str = "HiddenOrderBalls-v0"  # any id envs.make_env knows (MuJoCo, classic control, the project's)
-    num_balls: int = 2  # HiddenOrderBalls-v0 only: balls in the hidden order
-    view: str = "egocentric"  # HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full
-    seed: int = 0  # seeds random, numpy, torch, the env and its action space
-    device: str = "auto"  # auto | cpu | cuda
-    total_steps: int = 40_000  # environment steps
-    prefill: int = 5_000  # random-policy steps before training starts
-    pretrain: int = 100  # updates on the prefill data before the agent acts
-    train_every: int = 5  # environment steps per update
-    batch_size: int = 16  # sequences per update (B)
-    seq_len: int = 32  # steps per sequence (T)
-    reward_windows: float = 0.5  # share of each batch's windows drawn to hold a nonzero reward (paper: 0)
-    deter: int = 128  # GRU state size
-    stoch: int = 16  # latent variables (DreamerV2: 32)
-    classes: int = 16  # classes per latent variable (categorical latents; DreamerV2: 32)
-    latent: str = "categorical"  # categorical (DreamerV2) | gaussian (DreamerV1)
-    hidden: int = 128  # MLP width
-    cnn_depth: int = 16  # channels of the first conv layer
-    kl_balance: float = 0.8  # alpha: weight of the prior side of the KL
-    kl_free: float = 0.0  # free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)
-    kl_scale: float = 0.1  # weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)
-    horizon: int = 15  # imagination horizon H
-    gamma: float = 0.99  # discount
-    lambda_: float = 0.95  # lambda of the lambda-returns
-    actor_entropy: float = 3e-2  # entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)
-    actor_unimix: float = 0.01  # DreamerV3: discrete policies mix this share of uniform into their probabilities
-    return_norm: bool = False  # DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)
-    symlog_critic: bool = False  # DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)
-    target_every: int = 100  # updates between slow-critic copies
-    model_lr: float = 1e-3  # world-model learning rate
-    actor_lr: float = 2e-4  # actor learning rate
-    critic_lr: float = 3e-4  # critic learning rate
-    planner: str = "actor"  # actor (Dreamer) | cem (PlaNet: plan with the model, no actor)
-    cem_horizon: int = 12  # CEM planning horizon
-    cem_candidates: int = 200  # action sequences per CEM iteration
-    cem_top: int = 20  # elites refit per iteration
-    cem_iters: int = 5  # CEM iterations per env step
-    eval_every: int = 5_000  # environment steps between evaluations
-    eval_episodes: int = 10  # episodes per evaluation (mode actions)
-    log_every: int = 1_000  # environment steps between log lines
-    checkpoint_every: int = 10_000  # environment steps between checkpoints
-    resume: str = ""  # checkpoint path to continue from
-    run_dir: str = ""  # output folder (default runs/dreamer__{env}__{seed}__{time})
-    save_figures: bool = False  # write the open-loop prediction figure into the run folder at the end
-    threads: int = 0  # torch CPU threads (0: torch's default)
+    env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
+    num_balls: int = arg(2, "HiddenOrderBalls-v0 only: balls in the hidden order")
+    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full")
+    seed: int = arg(0, "seeds random, numpy, torch, the env and its action space")
+    device: str = arg("auto", "auto | cpu | cuda")
+    total_steps: int = arg(40_000, "environment steps")
+    prefill: int = arg(5_000, "random-policy steps before training starts")
+    pretrain: int = arg(100, "updates on the prefill data before the agent acts")
+    train_every: int = arg(5, "environment steps per update")
+    batch_size: int = arg(16, "sequences per update (B)")
+    seq_len: int = arg(32, "steps per sequence (T)")
+    reward_windows: float = arg(0.5, "share of each batch's windows drawn to hold a nonzero reward (paper: 0)")
+    deter: int = arg(128, "GRU state size")
+    stoch: int = arg(16, "latent variables (DreamerV2: 32)")
+    classes: int = arg(16, "classes per latent variable (categorical latents; DreamerV2: 32)")
+    latent: str = arg("categorical", "categorical (DreamerV2) | gaussian (DreamerV1)")
+    hidden: int = arg(128, "MLP width")
+    cnn_depth: int = arg(16, "channels of the first conv layer")
+    kl_balance: float = arg(0.8, "alpha: weight of the prior side of the KL")
+    kl_free: float = arg(0.0, "free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)")
+    kl_scale: float = arg(0.1, "weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)")
+    horizon: int = arg(15, "imagination horizon H")
+    gamma: float = arg(0.99, "discount")
+    lambda_: float = arg(0.95, "lambda of the lambda-returns")
+    actor_entropy: float = arg(3e-2, "entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)")
+    actor_unimix: float = arg(0.01, "DreamerV3: discrete policies mix this share of uniform into their probabilities")
+    return_norm: bool = arg(False,
+                            "DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)")
+    symlog_critic: bool = arg(False,
+                              "DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)")
+    target_every: int = arg(100, "updates between slow-critic copies")
+    model_lr: float = arg(1e-3, "world-model learning rate")
+    actor_lr: float = arg(2e-4, "actor learning rate")
+    critic_lr: float = arg(3e-4, "critic learning rate")
+    planner: str = arg("actor", "actor (Dreamer) | cem (PlaNet: plan with the model, no actor)")
+    cem_horizon: int = arg(12, "CEM planning horizon")
+    cem_candidates: int = arg(200, "action sequences per CEM iteration")
+    cem_top: int = arg(20, "elites refit per iteration")
+    cem_iters: int = arg(5, "CEM iterations per env step")
+    eval_every: int = arg(5_000, "environment steps between evaluations")
+    eval_episodes: int = arg(10, "episodes per evaluation (mode actions)")
+    log_every: int = arg(1_000, "environment steps between log lines")
+    checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
+    resume: str = arg("", "checkpoint path to continue from")
+    run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
+    save_figures: bool = arg(False, "write the open-loop prediction figure into the run folder at the end")
+    threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
 def validate(args):
@@ -830,14 +837,18 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
+        help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
         flag = "--" + field.name.rstrip("_").replace("_", "-")
         if field.type is bool or field.type == "bool":
-            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default)
+            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default,
+                                help=help_)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            parser.add_argument(flag, dest=field.name, type=kind, default=field.default)
+            parser.add_argument(flag, dest=field.name, type=kind, default=field.default, help=help_,
+                                metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

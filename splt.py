@@ -56,37 +56,42 @@ import torch.nn.functional as F
 import envs
 
 
+def arg(default, help):
+    """A config field: its help text and default are what --help shows."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 @dataclass
 class Args:
-    dataset: str = "car_following"  # car_following | PATH.npz (D4RL keys) | minari:ID
-    env_id: str = ""  # env to evaluate in (default: CarFollowing-v0 for the built-in dataset)
-    dataset_steps: int = 100_000  # transitions generated for the built-in dataset
-    seed: int = 0  # seeds random, numpy, torch, the dataset and the env
-    device: str = "auto"  # auto | cpu | cuda
-    n_world: int = 2  # world latent bits (car following: 2)
-    n_policy: int = 3  # policy latent bits (car following: 3)
-    beta: float = 1e-3  # weight of each latent's KL to the uniform prior
-    window: int = 10  # transitions per training window (K)
-    n_layer: int = 2  # blocks per transformer
-    n_head: int = 4  # attention heads
-    n_embd: int = 64  # embedding width
-    dropout: float = 0.1  # dropout in attention and MLPs
-    batch_size: int = 64  # windows per update
-    train_steps: int = 15_000  # updates (the offline equivalent of --total-steps)
-    lr: float = 3e-4  # peak learning rate
-    warmup: int = 200  # linear warm-up updates, then cosine decay to 10%
-    weight_decay: float = 0.1  # on matrices only
-    action_weight: float = 5.0  # loss weight of the action term
-    gamma: float = 0.99  # discount of the return-to-go and the planner's score
-    horizon: int = 5  # planned steps
-    context: int = 5  # real transitions kept as context
-    aggregate: str = "min"  # over world codes: min (SPLT) | max (optimistic) | mean
-    eval_episodes: int = 100  # evaluation episodes (CarFollowing-v0: the planners' protocol)
-    log_every: int = 250  # updates between log lines
-    checkpoint_every: int = 1_000  # updates between checkpoints
-    resume: str = ""  # checkpoint to continue training from
-    run_dir: str = ""  # output folder (default runs/splt__{dataset}__{seed}__{time})
-    threads: int = 0  # torch CPU threads (0: torch's default)
+    dataset: str = arg("car_following", "car_following | PATH.npz (D4RL keys) | minari:ID")
+    env_id: str = arg("", "env to evaluate in (default: CarFollowing-v0 for the built-in dataset)")
+    dataset_steps: int = arg(100_000, "transitions generated for the built-in dataset")
+    seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
+    device: str = arg("auto", "auto | cpu | cuda")
+    n_world: int = arg(2, "world latent bits (car following: 2)")
+    n_policy: int = arg(3, "policy latent bits (car following: 3)")
+    beta: float = arg(1e-3, "weight of each latent's KL to the uniform prior")
+    window: int = arg(10, "transitions per training window (K)")
+    n_layer: int = arg(2, "blocks per transformer")
+    n_head: int = arg(4, "attention heads")
+    n_embd: int = arg(64, "embedding width")
+    dropout: float = arg(0.1, "dropout in attention and MLPs")
+    batch_size: int = arg(64, "windows per update")
+    train_steps: int = arg(15_000, "updates (the offline equivalent of --total-steps)")
+    lr: float = arg(3e-4, "peak learning rate")
+    warmup: int = arg(200, "linear warm-up updates, then cosine decay to 10%")
+    weight_decay: float = arg(0.1, "on matrices only")
+    action_weight: float = arg(5.0, "loss weight of the action term")
+    gamma: float = arg(0.99, "discount of the return-to-go and the planner's score")
+    horizon: int = arg(5, "planned steps")
+    context: int = arg(5, "real transitions kept as context")
+    aggregate: str = arg("min", "over world codes: min (SPLT) | max (optimistic) | mean")
+    eval_episodes: int = arg(100, "evaluation episodes (CarFollowing-v0: the planners' protocol)")
+    log_every: int = arg(250, "updates between log lines")
+    checkpoint_every: int = arg(1_000, "updates between checkpoints")
+    resume: str = arg("", "checkpoint to continue training from")
+    run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
+    threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
 def validate(args):
@@ -587,10 +592,13 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
+        help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default)
+        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default,
+                            help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -54,41 +54,46 @@ import torch.nn.functional as F
 import envs
 
 
+def arg(default, help):
+    """A config field: its help text and default are what --help shows."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 @dataclass
 class Args:
-    dataset: str = "car_following"  # car_following | car_following_idm | four_rooms | PATH.npz | minari:ID
-    env_id: str = ""  # env to evaluate in (default: the dataset's own env)
-    task: str = "offline_rl"  # offline_rl | imitation | goal
-    dataset_steps: int = 100_000  # transitions generated for the built-in datasets
-    seed: int = 0  # seeds random, numpy, torch, the dataset and the env
-    device: str = "auto"  # auto | cpu | cuda
-    n_bins: int = 100  # bins per dimension
-    strategy: str = "quantile"  # quantile | uniform
-    gamma: float = 0.99  # discount of the return-to-go and of the planner
-    termination_penalty: float = 0.0  # added to the reward of real terminals (the reference: -100 on D4RL)
-    n_layer: int = 4  # transformer blocks
-    n_head: int = 4  # attention heads
-    n_embd: int = 128  # embedding width
-    dropout: float = 0.1  # dropout in attention and MLPs
-    max_tokens: int = 512  # the context cap in tokens
-    batch_size: int = 256  # windows per update
-    train_steps: int = 4_000  # updates (the offline equivalent of --total-steps)
-    lr: float = 6e-4  # peak learning rate
-    warmup: int = 400  # linear warm-up updates
-    weight_decay: float = 0.1  # on matrices only
-    action_weight: float = 5.0  # loss weight of action tokens
-    horizon: int = 5  # planned transitions
-    context: int = 5  # real transitions kept as context
-    beam_width: int = 32  # beams kept
-    n_expand: int = 2  # samples per beam and planned transition (offline RL)
-    cdf_act: float = 0.6  # inverse top-p cut for sampled action tokens
-    decode: str = "beam"  # imitation / goal: beam (most likely action tokens) | sample (after the --cdf-act cut)
-    eval_episodes: int = 100  # evaluation episodes
-    log_every: int = 200  # updates between log lines
-    checkpoint_every: int = 1_000  # updates between checkpoints
-    resume: str = ""  # checkpoint to continue training from
-    run_dir: str = ""  # output folder (default runs/trajectory_transformer__{dataset}__{seed}__{time})
-    threads: int = 0  # torch CPU threads (0: torch's default)
+    dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | PATH.npz | minari:ID")
+    env_id: str = arg("", "env to evaluate in (default: the dataset's own env)")
+    task: str = arg("offline_rl", "offline_rl | imitation | goal")
+    dataset_steps: int = arg(100_000, "transitions generated for the built-in datasets")
+    seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
+    device: str = arg("auto", "auto | cpu | cuda")
+    n_bins: int = arg(100, "bins per dimension")
+    strategy: str = arg("quantile", "quantile | uniform")
+    gamma: float = arg(0.99, "discount of the return-to-go and of the planner")
+    termination_penalty: float = arg(0.0, "added to the reward of real terminals (the reference: -100 on D4RL)")
+    n_layer: int = arg(4, "transformer blocks")
+    n_head: int = arg(4, "attention heads")
+    n_embd: int = arg(128, "embedding width")
+    dropout: float = arg(0.1, "dropout in attention and MLPs")
+    max_tokens: int = arg(512, "the context cap in tokens")
+    batch_size: int = arg(256, "windows per update")
+    train_steps: int = arg(4_000, "updates (the offline equivalent of --total-steps)")
+    lr: float = arg(6e-4, "peak learning rate")
+    warmup: int = arg(400, "linear warm-up updates")
+    weight_decay: float = arg(0.1, "on matrices only")
+    action_weight: float = arg(5.0, "loss weight of action tokens")
+    horizon: int = arg(5, "planned transitions")
+    context: int = arg(5, "real transitions kept as context")
+    beam_width: int = arg(32, "beams kept")
+    n_expand: int = arg(2, "samples per beam and planned transition (offline RL)")
+    cdf_act: float = arg(0.6, "inverse top-p cut for sampled action tokens")
+    decode: str = arg("beam", "imitation / goal: beam (most likely action tokens) | sample (after the --cdf-act cut)")
+    eval_episodes: int = arg(100, "evaluation episodes")
+    log_every: int = arg(200, "updates between log lines")
+    checkpoint_every: int = arg(1_000, "updates between checkpoints")
+    resume: str = arg("", "checkpoint to continue training from")
+    run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__{seed}__{time})")
+    threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
 def validate(args):
@@ -613,10 +618,13 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
+        help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default)
+        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default,
+                            help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)
