@@ -176,6 +176,51 @@ class HiddenOrderBalls(gym.Env):
         return None
 
 
+def hidden_order_expert(env, memory=True, seed=0):
+    """A scripted HiddenOrderBalls policy, `policy(obs) -> action`, for reference returns.
+
+    It walks shortest paths (around the other balls) to a chosen ball, reading the unwrapped env's ball cells,
+    visible balls, agent cell and progress, but never `order`. With `memory` it remembers, within the episode,
+    which ball was right or wrong at each position of the order and picks the right one or an untried one; without
+    it the next ball is drawn at random from those on the grid. Call it once per step, after reset and each step.
+    """
+    u, rng = env.unwrapped, np.random.default_rng(seed)
+    state = {}
+
+    def policy(obs):
+        if u.steps == 0:  # a new episode: forget everything
+            state.update(right={}, wrong={k: set() for k in range(u.num_balls)}, pending=None, target=None)
+        if state["pending"] is not None:  # learn from the last step onto a ball
+            k, ball, rounds = state["pending"]
+            if u.rounds > rounds or u.progress == k + 1:
+                state["right"][k] = ball
+            else:
+                state["wrong"][k].add(ball)
+            state["pending"] = state["target"] = None
+        k = u.progress
+        balls = [b for b in range(u.num_balls) if u.visible[b]]
+        if state["target"] not in balls:
+            untried = [b for b in balls if b not in state["wrong"][k]] if memory else balls
+            state["target"] = state["right"].get(k) if memory and k in state["right"] else rng.choice(untried)
+        goal = u.ball_cells[state["target"]]
+        blocked = {u.ball_cells[b] for b in balls if b != state["target"]}
+        parents, frontier = {goal: None}, deque([goal])  # breadth-first search back from the goal
+        while frontier and u.agent_cell not in parents:
+            cell = frontier.popleft()
+            for move in MOVES:
+                nxt = (cell[0] - int(move[0]), cell[1] - int(move[1]))
+                if 0 <= nxt[0] < u.size and 0 <= nxt[1] < u.size and nxt not in parents and nxt not in blocked:
+                    parents[nxt] = cell
+                    frontier.append(nxt)
+        step_to = parents.get(u.agent_cell, goal)  # boxed in by balls: head straight for the goal
+        d_row, d_col = step_to[0] - u.agent_cell[0], step_to[1] - u.agent_cell[1]
+        if parents.get(u.agent_cell) == goal:  # this step lands on the target: see what it does next call
+            state["pending"] = (k, state["target"], u.rounds)
+        return (UP if d_row < 0 else DOWN) if d_row else (LEFT if d_col < 0 else RIGHT)
+
+    return policy
+
+
 # -------------------- CarFollowing-v0 ---------------------------------------------------------------------------
 class CarFollowing(gym.Env):
     """Follow a lead car that, unknown to the ego car, either stops at a sign at x = 70 m or drives on.

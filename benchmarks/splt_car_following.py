@@ -6,8 +6,8 @@ Trains splt.py once on car_following_dataset(100_000) (IDM drivers with headway 
 same model on the planners' protocol (100 episodes, episode i seeded with i, the lead stops iff i is even) with
 each way of aggregating over world codes. Also trains the Trajectory Transformer on the same data (unless
 --skip-tt), times the cached planner against one that recomputes both decoders for every token, and writes
-docs/splt_car_following.png (gap to the lead over time in a stop episode where the optimistic choice crashes,
-if any, and in a go episode, min vs max) and docs/splt_car_following.csv (the table). `--checkpoint PATH`
+docs/splt/car_following.png (gap to the lead over time in a stop episode where the optimistic choice crashes,
+if any, and in a go episode, min vs max) and docs/splt/car_following.csv (the table). `--checkpoint PATH`
 evaluates a trained run's checkpoint instead of training (its training throughput is then not printed).
 """
 
@@ -122,7 +122,7 @@ def main():
     print("| --- | --- | --- |")
     for name, ret, crash in rows:
         print(f"| {name} | {ret:.1f} | {crash:.2f} |")
-    with open(os.path.join(ROOT, "docs", "splt_car_following.csv"), "w", newline="") as f:
+    with open(os.path.join(ROOT, "docs", "splt", "car_following.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["policy", "mean_return", "crash_rate"])
         w.writerows([(n, round(float(r), 2), round(float(c), 3)) for n, r, c in rows])
@@ -156,8 +156,8 @@ def main():
         ax.legend()
     axes[0].set_ylabel("gap to the lead (m)")
     fig.tight_layout()
-    fig.savefig(os.path.join(ROOT, "docs", "splt_car_following.png"), dpi=100)
-    print("wrote docs/splt_car_following.png and docs/splt_car_following.csv")
+    fig.savefig(os.path.join(ROOT, "docs", "splt", "car_following.png"), dpi=100)
+    print("wrote docs/splt/car_following.png and docs/splt/car_following.csv")
 
 
 if __name__ == "__main__":

@@ -59,60 +59,101 @@ def run(algo, task, extra):
     print(result)
 
 
-def random_policy(task, episodes=500):
-    """Mean return and success rate of uniformly random actions (the bar an agent has to clear)."""
+def policy_returns(env, policy, episodes, seed=10_000):
+    """Mean return and success rate of `policy(obs) -> action` over `episodes` seeded episodes."""
     import numpy as np
 
-    import envs
-
-    flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
-    kwargs = {"num_balls": int(flags["--num-balls"])} if "--num-balls" in flags else {}
-    env = envs.make_env(flags["--env-id"], seed=0, **kwargs)
     returns, successes = [], []
     for i in range(episodes):
-        env.reset(seed=10_000 + i)
+        obs, _ = env.reset(seed=seed + i)
         total, done, info = 0.0, False, {}
         while not done:
-            _, r, terminated, truncated, info = env.step(env.action_space.sample())
+            obs, r, terminated, truncated, info = env.step(policy(obs))
             total, done = total + r, terminated or truncated
         returns.append(total)
         successes.append(float(info.get("success", False)))
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+def references(task, episodes=500):
+    """{name: (mean return, success)} of the policies an agent is compared with: random actions, and on
+    HiddenOrderBalls the scripted experts without and with memory (envs.hidden_order_expert)."""
+    import envs
+
+    flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
+    kwargs = {"num_balls": int(flags["--num-balls"])} if "--num-balls" in flags else {}
+    env = envs.make_env(flags["--env-id"], seed=0, **kwargs)
+    out = {"random policy": policy_returns(env, lambda obs: env.action_space.sample(), episodes)}
+    if kwargs:
+        for name, memory in (("expert without memory", False), ("expert with memory", True)):
+            out[name] = policy_returns(env, envs.hidden_order_expert(env, memory=memory), episodes)
+    return out
+
+
+def print_references():
+    """The reference table of docs/envs.md: 500 episodes each, 2, 3 and 4 balls."""
+    TASKS["balls4"] = TASKS["balls2"][:3] + ["4"] + TASKS["balls2"][4:]
+    print("| balls | random policy | expert without memory | expert with memory |")
+    print("| --- | --- | --- | --- |")
+    for n in (2, 3, 4):
+        ref = references(f"balls{n}")
+        cells = " | ".join(f"{ret:.2f} / {success:.2f}" for ret, success in ref.values())
+        print(f"| {n} | {cells} |")
+    print("(mean return / success rate over 500 episodes, seeds 10000-10499)")
+
+
+def load_runs(task, tag=""):
+    """{algo: {seed: rows}} of the evaluated rows of every saved run of `task` (with `tag`)."""
+    runs = {}
+    for algo in ("dreamer", "transdreamer"):
+        pattern = os.path.join(DOCS, algo, f"{TASK_NAMES[task]}{'_' + tag if tag else ''}_seed*.csv")
+        for path in sorted(glob.glob(pattern)):
+            seed = int(path[:-4].rsplit("_seed", 1)[1])
+            rows = [r for r in csv.DictReader(open(path)) if r["eval_return"] != ""]
+            runs.setdefault(algo, {})[seed] = rows
+    return runs
+
+
 def plot(task, tag=""):
+    """Evaluation return and success against env steps: each seed thin, the mean over seeds thick, the reference
+    policies as horizontal lines; prints mean +- std over seeds of the final evaluation and of the area under the
+    return curve (the mean of the evaluations)."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     balls = task.startswith("balls")
-    y_key = "eval_success" if balls else "eval_return"
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    print("| run | env steps | minutes | eval return | eval success |")
-    print("| --- | --- | --- | --- | --- |")
-    for path in sorted(glob.glob(os.path.join(DOCS, f"compare_{task}_*{tag}*_seed*.csv"))):
-        name = os.path.basename(path)[len(f"compare_{task}_"):-4]
-        rows = [r for r in csv.DictReader(open(path)) if r["eval_return"] != ""]
-        style = "o-" if name.startswith("transdreamer") else "s--"
-        for ax, x_key in zip(axes, ("step", "wall_min")):
-            ax.plot([float(r[x_key]) for r in rows], [float(r[y_key]) for r in rows], style, label=name)
-        last = rows[-1]
-        print(f"| {name} | {last['step']} | {float(last['wall_min']):.1f} | {float(last['eval_return']):.2f} | "
-              f"{float(last['eval_success']):.2f} |")
-    random_return, random_success = random_policy(task)
-    print(f"| random policy (500 episodes) | | | {random_return:.2f} | {random_success:.2f} |")
-    for ax in axes:
-        ax.axhline(random_success if balls else random_return, color="grey", ls=":", label="random policy")
-    for ax, label in zip(axes, ("environment steps", "wall-clock minutes")):
-        ax.set_xlabel(label)
-        ax.set_ylabel("success rate" if balls else "evaluation return")
+    keys = ("eval_return", "eval_success") if balls else ("eval_return",)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 3.4), squeeze=False)
+    print("| agent | seeds | env steps | final return | final success | return AUC (mean over evaluations) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for (algo, seeds), colour in zip(load_runs(task, tag).items(), ("tab:orange", "tab:blue")):
+        n = min(len(rows) for rows in seeds.values())  # evaluations that every seed reached
+        steps = [int(r["step"]) for r in next(iter(seeds.values()))[:n]]
+        for ax, key in zip(axes[0], keys):
+            curves = np.array([[float(r[key]) for r in rows[:n]] for rows in seeds.values()])
+            for curve in curves:
+                ax.plot(steps, curve, color=colour, lw=0.7, alpha=0.5)
+            ax.plot(steps, curves.mean(0), color=colour, lw=2.2, label=f"{algo} (mean of {len(curves)} seeds)")
+        final = np.array([[float(rows[n - 1][k]) for k in ("eval_return", "eval_success")] for rows in seeds.values()])
+        auc = np.array([np.mean([float(r["eval_return"]) for r in rows[:n]]) for rows in seeds.values()])
+        print(f"| {algo} | {', '.join(map(str, seeds))} | {steps[-1]} | {final[:, 0].mean():.2f} +- "
+              f"{final[:, 0].std():.2f} | {final[:, 1].mean():.2f} +- {final[:, 1].std():.2f} | "
+              f"{auc.mean():.2f} +- {auc.std():.2f} |")
+    for (name, values), style in zip(references(task).items(), (":", "--", "-.")):
+        print(f"| {name} (500 episodes) | | | {values[0]:.2f} | {values[1]:.2f} | |")
+        for ax, value in zip(axes[0], values):
+            ax.axhline(value, color="grey", ls=style, lw=1, label=name)
+    for ax, key in zip(axes[0], keys):
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(key.replace("eval_", "evaluation ").replace("success", "success rate"))
         ax.grid(alpha=0.3)
-        ax.locator_params(axis="x", nbins=5)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"TransDreamer vs Dreamer: {task} {tag}", fontsize=9)
+    axes[0, -1].legend(fontsize=7)
+    fig.suptitle(f"TransDreamer and Dreamer on {TASK_NAMES[task]}{' ' + tag if tag else ''}", fontsize=9)
     fig.tight_layout()
-    out = f"compare_{task}{'_' + tag if tag else ''}.png"
+    out = os.path.join("transdreamer", f"{TASK_NAMES[task]}{'_' + tag if tag else ''}.png")
     fig.savefig(os.path.join(DOCS, out), dpi=110)
     print(f"wrote docs/{out}")
 
@@ -139,7 +180,7 @@ def scripted_plan(env, seed, steps=40):
 
 def frames(task, seed=0):
     import numpy as np
-    from world_model_diagnostics import load_agent
+    from hidden_order_world_model_diagnostics import load_agent
 
     rows, plan, episode_seed = [], None, 30_000
     for name in ("Dreamer", "TransDreamer"):
@@ -174,6 +215,8 @@ if __name__ == "__main__":
         run(sys.argv[2], sys.argv[3], sys.argv[4:])
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "plot":
         plot(*sys.argv[2:])
+    elif sys.argv[1:] == ["references"]:
+        print_references()
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
         frames(sys.argv[2], int(sys.argv[3]) if len(sys.argv) == 4 else 0)
     else:

@@ -168,6 +168,48 @@ def _car(ego_x, ego_v, lead_x, lead_v, braking):
     return env
 
 
+class OrderHidden:
+    """The unwrapped env as the expert sees it: every attribute but `order`, which fails when read."""
+
+    def __init__(self, env):
+        self.unwrapped = self
+        self._env = env.unwrapped
+
+    def __getattr__(self, name):
+        if name == "order":
+            raise AssertionError("the expert read the hidden order")
+        return getattr(self._env, name)
+
+
+def _expert_episodes(num_balls, memory, episodes):
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=num_balls)
+    policy = envs.hidden_order_expert(OrderHidden(env), memory=memory, seed=0)
+    returns, successes = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=i)
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, info = env.step(policy(obs))
+            total, done = total + r, terminated or truncated
+        returns.append(total)
+        successes.append(info["success"])
+    return np.mean(returns), np.mean(successes)
+
+
+@pytest.mark.parametrize("num_balls", [2, 3, 4])
+def test_expert_with_memory_succeeds_in_every_episode_without_reading_the_order(num_balls):
+    mean_return, success = _expert_episodes(num_balls, memory=True, episodes=30)
+    assert success == 1.0
+    # at least two rounds of num_balls paying balls: memory makes every round after the first a straight walk
+    assert mean_return >= 2 * 3 * num_balls
+
+
+def test_memoryless_expert_does_not_read_the_order_and_falls_behind_with_more_balls():
+    with_memory, _ = _expert_episodes(3, memory=True, episodes=30)
+    without, _ = _expert_episodes(3, memory=False, episodes=30)
+    assert without < 0.75 * with_memory  # guessing again every round costs walks onto wrong balls
+
+
 def test_car_dynamics_by_hand():
     env = _car(0.0, 10.0, 15.0, 8.0, braking=False)
     obs, r, terminated, truncated, info = env.step(np.array([-0.5], np.float32))

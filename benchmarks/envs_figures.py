@@ -1,6 +1,6 @@
-"""Render the README's pictures of the three environments (docs/env_*.png) and print reference returns.
+"""Render docs/envs.md's pictures of the three environments (docs/envs/*.png) and print reference returns.
 
-    python benchmarks/env_figures.py
+    python benchmarks/envs_figures.py
 
 Each picture is the env's own `render()` output. The printed figures are what a policy has to beat: a random
 policy on each task, and on CarFollowing-v0 the IDM drivers on the planners' evaluation protocol.
@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 
-DOCS = os.path.join(os.path.dirname(__file__), "..", "docs")
+DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "envs")
 
 
 def random_return(env_id, episodes=50, **kwargs):
@@ -43,7 +43,7 @@ def save(img_list, titles, name):
     fig.tight_layout()
     fig.savefig(os.path.join(DOCS, name), dpi=100)
     plt.close(fig)
-    print(f"wrote docs/{name}")
+    print(f"wrote docs/envs/{name}")
 
 
 def main():
@@ -56,7 +56,7 @@ def main():
     ego_obs, _ = ego.reset(seed=0)
     save([balls.render(), obs.transpose(1, 2, 0), ego_obs.transpose(1, 2, 0)],
          [f"render()\nhidden order: {order}", "observation, view='full' (3x16x16)",
-          "view='egocentric' (7x7 cells)"], "env_hidden_order_balls.png")
+          "view='egocentric' (7x7 cells)"], "hidden_order_balls.png")
 
     car = envs.CarFollowing(lead_stops=True, render_mode="rgb_array")
     obs, _ = car.reset(seed=0)
@@ -72,13 +72,13 @@ def main():
         ax.set_title(title, fontsize=8, loc="left")
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(os.path.join(DOCS, "env_car_following.png"), dpi=100)
+    fig.savefig(os.path.join(DOCS, "car_following.png"), dpi=100)
     plt.close(fig)
-    print("wrote docs/env_car_following.png")
+    print("wrote docs/envs/car_following.png")
 
     rooms = envs.FourRooms(render_mode="rgb_array")
     rooms.reset(seed=0)
-    save([rooms.render()], ["FourRooms-v0 (red: agent, green: goal)"], "env_four_rooms.png")
+    save([rooms.render()], ["FourRooms-v0 (red: agent, green: goal)"], "four_rooms.png")
 
     for n in (2, 4):
         mean = random_return("HiddenOrderBalls-v0", num_balls=n)

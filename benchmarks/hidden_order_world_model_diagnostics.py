@@ -1,7 +1,7 @@
 """What a trained Dreamer / TransDreamer world model gets right on HiddenOrderBalls: reward and sprites.
 
-    python benchmarks/world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
-    python benchmarks/world_model_diagnostics.py transdreamer runs/bench_transdreamer_balls2_seed0/checkpoint.pt
+    python benchmarks/hidden_order_world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
+    python benchmarks/hidden_order_world_model_diagnostics.py transdreamer runs/bench_transdreamer_balls2_seed0/checkpoint.pt
 
 From the checkpoint's own replay: 200 training windows that end on a step that paid +3 and 200 that end at random;
 prints the reward head's prediction at the last step of each (posterior features, as in training) and the

@@ -1,6 +1,6 @@
 """Does Dreamer's actor learn to walk to a ball inside a trained world model that is never updated?
 
-    python benchmarks/actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2] [--return-norm]
+    python benchmarks/hidden_order_actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2] [--return-norm]
         [--symlog-critic] [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
 
 CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 with the full view (its world model and its replay; the
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from world_model_diagnostics import load_agent  # noqa: E402
+from hidden_order_world_model_diagnostics import load_agent  # noqa: E402
 
 import dreamer  # noqa: E402
 import envs  # noqa: E402

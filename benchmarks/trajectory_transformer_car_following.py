@@ -1,6 +1,6 @@
 """Trajectory Transformer on CarFollowing-v0: offline RL from the mixed IDM dataset, on the planners' protocol.
 
-    python benchmarks/tt_car_following.py [extra trajectory_transformer.py flags]
+    python benchmarks/trajectory_transformer_car_following.py [extra trajectory_transformer.py flags]
 
 Trains on car_following_dataset(100_000) (IDM drivers with headway ~ U(0, 7), some of which crash), then plans
 on the evaluation protocol (100 episodes, episode i seeded with i, the lead stops iff i is even). Prints the

@@ -1,7 +1,7 @@
 """Trajectory Transformer: imitation of one IDM driver on CarFollowing-v0, and goal reaching on FourRooms-v0.
 
-    python benchmarks/tt_imitation_goal.py imitation [extra trajectory_transformer.py flags]
-    python benchmarks/tt_imitation_goal.py goal [extra trajectory_transformer.py flags]
+    python benchmarks/trajectory_transformer_imitation_goal.py imitation [extra trajectory_transformer.py flags]
+    python benchmarks/trajectory_transformer_imitation_goal.py goal [extra trajectory_transformer.py flags]
 
 imitation: trains on car_following_dataset(100_000, headway=0.4) (the best IDM driver with N(0, 0.01^2) action
 noise) with likelihood beam search over the action tokens, and compares the planner's mean return and crash rate on
@@ -23,7 +23,7 @@ import trajectory_transformer as tt  # noqa: E402
 
 def main():
     if len(sys.argv) < 2 or sys.argv[1] not in ("imitation", "goal"):
-        sys.exit("usage: tt_imitation_goal.py imitation|goal [trajectory_transformer.py flags]")
+        sys.exit("usage: trajectory_transformer_imitation_goal.py imitation|goal [trajectory_transformer.py flags]")
     task = sys.argv[1]
     flags = {"imitation": ["--dataset", "car_following_idm", "--task", "imitation"],
              "goal": ["--dataset", "four_rooms", "--task", "goal", "--strategy", "uniform"]}[task]

@@ -1,8 +1,8 @@
 """Does a world model learn HiddenOrderBalls' rare reward events? Trained on a fixed random-policy replay, read on
 fresh episodes.
 
-    python benchmarks/world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1] [-- SCRIPT FLAGS]
-    python benchmarks/world_model_fit.py transdreamer -- --num-balls 2 --kl-scale 1.0
+    python benchmarks/hidden_order_world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1] [-- SCRIPT FLAGS]
+    python benchmarks/hidden_order_world_model_fit.py transdreamer -- --num-balls 2 --kl-scale 1.0
 
 Collects `--steps` environment steps with uniformly random actions (the agents' random prefill, made as long as a
 whole run) and trains only the world model of `dreamer.py` or `transdreamer.py` (its own loss, optimiser and
@@ -14,7 +14,7 @@ at random). Twice: on the posterior (the new frame seen) and on one step of the 
 imagination; the share of 32 prior samples whose reward is above 1.5). The last column reads the same on the
 paying steps of the training replay itself (fitting them, as against generalising to fresh ones). An actor can only
 learn to collect balls from a model whose prior is high on the paying steps of fresh episodes and low on the others.
-The measured runs are in docs/world_model_fit_dreamer.txt.
+The measured runs are in docs/dreamer/world_model_fit.txt and docs/transdreamer/world_model_fit.txt.
 """
 
 import argparse
@@ -89,7 +89,7 @@ def main():
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[o.algo]
     args = module.parse_args(argv[split + 1:])
     if args.env_id != "HiddenOrderBalls-v0":
-        sys.exit("world_model_fit.py reads HiddenOrderBalls-v0's reward events: --env-id must be HiddenOrderBalls-v0")
+        sys.exit("hidden_order_world_model_fit.py reads HiddenOrderBalls-v0's reward events: --env-id must be HiddenOrderBalls-v0")
     torch.manual_seed(args.seed)
     T = args.seq_len
     rng = np.random.default_rng(args.seed)

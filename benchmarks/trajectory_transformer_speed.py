@@ -1,6 +1,6 @@
 """Trajectory Transformer planning speed at the paper's Hopper-sized settings: key-value cache vs recompute.
 
-    python benchmarks/tt_planning_speed.py [--recompute-calls 1] [--cached-calls 3] [--threads 0]
+    python benchmarks/trajectory_transformer_speed.py [--recompute-calls 1] [--cached-calls 3] [--threads 0]
 
 11-d state, 3-d action (16 tokens per transition), the paper's GPT (4 layers, 4 heads, 128-d, 100 bins), beam
 128, expansion 2, horizon 15, 5 context transitions. Weights are untrained (speed does not depend on them);
