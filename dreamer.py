@@ -1,69 +1,66 @@
-"""DreamerV2: a world model with discrete latents, and an actor-critic trained purely in its imagination.
+"""DreamerV2: a world model with discrete latents and an actor-critic trained in its imagination.
 
-Paper: "Mastering Atari with Discrete World Models", Danijar Hafner, Timothy Lillicrap, Mohammad Norouzi,
-Jimmy Ba, 2021, arXiv:2010.02193. Also DreamerV1 ("Dream to Control", Hafner et al. 2020, arXiv:1912.01603) for
-the Gaussian latents (`--latent gaussian`) and PlaNet ("Learning Latent Dynamics for Planning from Pixels",
-Hafner et al. 2019, arXiv:1811.04551) for the cross-entropy-method planner (`--planner cem`).
-Reference implementation checked against: danijar/dreamerv2 (`dreamerv2/agent.py`, `nets.py`, `configs.yaml`).
+Paper: "Mastering Atari with Discrete World Models", Danijar Hafner, Timothy Lillicrap, Mohammad
+Norouzi, Jimmy Ba, 2021, arXiv:2010.02193. Options: DreamerV1's Gaussian latents (`--latent
+gaussian`; "Dream to Control", Hafner et al. 2020, arXiv:1912.01603) and PlaNet's
+cross-entropy-method planner (`--planner cem`; "Learning Latent Dynamics for Planning from Pixels",
+Hafner et al. 2019, arXiv:1811.04551). Reference code checked against: danijar/dreamerv2
+(`dreamerv2/agent.py`, `nets.py`, `configs.yaml`). Docs, results and the measurements behind the
+defaults: docs/dreamer.md.
 
 Implementation details:
- 1. Replay stores one row per env step: observation x_t, the action a_{t-1} that led to it, the reward r_t
-    received on arriving, the continuation flag c_t (0 after a termination) and is_first_t. Windows of T steps are
-    sampled from the whole stream (uniformly, or half of them around a nonzero reward: `--reward-windows`, see
-    the deviations); at rows with is_first the recurrent state is reset to zeros.
- 2. Encoder: a CNN for uint8 images (scaled to [0, 1], padded to a multiple of 8, bias-free convs, LayerNorm on the
-    output) or an MLP for vectors.
- 3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z is 32 variables
-    of 32 classes sampled with straight-through gradients, or (DreamerV1) a diagonal Gaussian, std = softplus + 0.1.
- 4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
-    continuation (Bernoulli logits).
- 5. World-model loss = recon + reward + continuation NLL + kl_scale * kl_loss(balance 0.8, free nats on the
-    mean). Defaults: the reference's Atari setting (KL scale 0.1, no free nats); its DMC setting
-    (1.0 and 1 free nat) is a flag away and is what the InvertedPendulum benchmarks use.
- 6. Imagination starts from every posterior state of the batch (B*T starts), horizon 15, actions from the actor;
-    world-model parameters are frozen (requires_grad off) during behaviour learning.
- 7. lambda_return: R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H, with d_t = gamma * the
-    predicted continuation of s_{t+1}; values from the slow target critic; loss weights = cumulative discounts.
- 8. Actor: REINFORCE with the target-critic baseline (discrete), or backpropagation of R_t through the learned
-    dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only. Critic: regression onto R_t.
-    Discrete policies mix 1% uniform into their probabilities (DreamerV3's unimix); `--return-norm` divides the
-    actor's returns by DreamerV3's scale max(1, S), S an EMA of the returns' 5-95% percentile range;
-    `--symlog-critic` regresses symlog(R_t) and reads values as symexp (DreamerV3 uses a two-hot critic instead).
-    The target critic is a hard copy made every 100 updates.
- 9. Acting: the posterior is updated with each real observation; actions are sampled in training and the mode is
-    used in evaluation. `--planner cem` replaces the actor with PlaNet's CEM over the model's predicted rewards.
+ 1. Replay: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps from the
+    whole stream, a share `--reward-windows` of them around a nonzero reward; the state is reset at
+    rows with is_first.
+ 2. Encoder: bias-free CNN on uint8 images in [0, 1] (padded to a multiple of 8) with a LayerNorm on
+    its output, or an MLP for vectors. Decoder: a unit-variance Gaussian on the pixels.
+ 3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z
+    is `stoch` categoricals of `classes` classes with straight-through gradients, or a diagonal
+    Gaussian (std softplus + 0.1).
+ 4. Heads on the features [h_t, z_t]: decoder, reward (unit-variance Gaussian), continuation
+    (Bernoulli logits).
+ 5. World-model loss = recon + reward + continuation NLL + kl_scale * kl_loss (balance 0.8, free
+    nats on the batch mean); defaults: the reference's Atari KL setting (scale 0.1, no free nats).
+ 6. Imagination from every posterior state of the batch (B*T starts), horizon 15, actor actions; the
+    world model's parameters are frozen (requires_grad off) during behaviour learning.
+ 7. lambda_return: R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H, with r_t and
+    d_t = gamma * continuation predicted at s_{t+1}; values from the slow target critic; weights =
+    cumulative discounts.
+ 8. Actor: REINFORCE with the target critic as baseline (discrete), backpropagation through the
+    dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only; 1% unimix for
+    discrete policies (DreamerV3); `--return-norm` divides returns by DreamerV3's max(1, EMA of the
+    5-95% range).
+ 9. Critic: regression onto R_t (`--symlog-critic`: onto symlog(R_t), values read as symexp); the
+    target critic is a hard copy every 100 updates.
+10. Acting: the posterior is updated with each real frame; sampled actions in training, the mode in
+    evaluation; `--planner cem` replaces the actor by PlaNet's CEM over the model's predicted
+    rewards.
 
-Deviations from the paper and the reference code (all for a 2-core CPU):
- - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
-   LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
-   encoder maps every frame to nearly the same embedding (the posterior logits barely vary between frames), the
-   straight-through samples carry no information and the model predicts the mean frame for thousands
-   of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
- - Small networks by default (GRU 128, MLPs 2 x 128, 16 x 16 categorical latents, CNN depth 16 on 16x16 images,
-   windows of 16 x 32) instead of 600-1024 units, 32 x 32 latents, 64x64 images and 16 x 50 windows; the paper's
-   sizes are flags away (`--deter 600 --hidden 400 --stoch 32 --classes 32 --seq-len 50`).
- - The image decoder starts from a linear layer onto a half-resolution grid (one transposed conv, one conv)
-   instead of transposed convs from a 1x1 map, which were slow to place the 2x2-pixel sprites of 16x16 frames.
- - A plain GRUCell (no layer norm inside the cell); Adam(W) with the reference's eps, clip and decay, larger rates.
- - Windows may cross episode boundaries (reset at is_first) instead of being cut inside single episodes.
- - The tanh-Gaussian's entropy is estimated from the sampled action (-log pi(a|s)), as the reference does by sampling.
- - Entropy bonus 3e-2 by default (the reference: 1e-3 for Atari, 1e-4 for DMC; the InvertedPendulum benchmarks
-   pass 3e-3) and DreamerV3's 1% unimix for discrete actions. At 3e-3 on HiddenOrderBalls with 1 ball the
-   policy's entropy fell from 1.38 to 0.02 within 200 updates on the first, still poor world model (2 balls: 0.46
-   after 400) and the mode action stayed one direction (the agent did not move on 80% of the steps), although an MLP
-   probe on the same features picks a move towards the ball on 97% of held-out states (measured by
-   `benchmarks/actor_in_frozen_model.py`, which also trains a fresh actor inside a frozen model). DreamerV3's
-   return normalisation is a flag, off by default: this task's rare farms (a ball next to the start pays on every
-   step) blow its scale up to 30 and more.
- - `--reward-windows p` draws a share p of each batch's windows around a row with a nonzero reward (the paper:
-   uniform windows, p = 0). With HiddenOrderBalls' few hundred +3 steps in 40k, uniform windows taught the prior
-   none of them even on its own replay (benchmarks/world_model_fit.py); with dense rewards it is nearly uniform.
-   The price: where an outcome is a guess (a first ball while the order is unknown pays half of the time),
-   windows chosen for their reward over-represent the paying outcome, so the model is optimistic there.
- - `--view egocentric` gives HiddenOrderBalls the paper's 7x7 agent-centred view instead of the full grid: walking
-   into a ball is then the same few pixels next to the centre wherever it happens, which the prior learns from
-   random data where it does not on the full grid (see the README).
- - CEM defaults are scaled down from PlaNet's 12 x 1000 candidates x 10 iterations to 12 x 200 x 5.
+Deviations from the paper and the reference code:
+ - `--reward-windows 0.5`: half the windows drawn around a nonzero reward (paper: uniform), for
+   sparse rewards.
+ - HiddenOrderBalls' `--view egocentric`: 7x7 cells centred on the agent, fixed orientation
+   (MiniGrid's view is in front of the agent and turns with it).
+ - Pixels in [0, 1] (reference: [-0.5, 0.5]), bias-free convs and a LayerNorm: an empty frame
+   encodes to 0.
+ - Decoder: a linear layer onto a half-resolution grid, one transposed conv, one conv (reference:
+   transposed convs from 1x1), which places small sprites sooner.
+ - Small networks (GRU 128, MLPs 2 x 128, 16 x 16 latents, CNN depth 16, windows 16 x 32), a plain
+   GRUCell and larger learning rates, for a 2-core CPU; the paper's sizes are flags.
+ - AdamW decays weights by (1 - lr * 1e-6) per step (reference: by (1 - 1e-6)).
+ - The "Atari setting" is its KL part only: the reference also scales the discount loss by 5, uses
+   gamma 0.999 and tanh reward clipping.
+ - Return indexing: pi(s_t) is paired with R_t built from r and d predicted at s_{t+1} (DreamerV3's
+   indexing); DreamerV2's code uses reward[:-1], disc[:-1] and target[1:] with eq. 4.
+ - Windows may cross episode boundaries (the state resets at is_first) instead of being cut inside
+   episodes.
+ - Entropy bonus 3e-2 (reference: 1e-3 Atari, 1e-4 DMC) with unimix: at 3e-3 the policy collapsed on
+   this task.
+ - The tanh-Gaussian's entropy is a one-sample estimate, -log pi(a|s); its std starts near 1
+   (DreamerV1: 5).
+ - `--latent gaussian` keeps the balanced KL and the --kl-* flags; DreamerV1's plain KL(q || p) with
+   3 free nats has the gradient of `--kl-balance 0.5 --kl-scale 2 --kl-free 3`.
+ - CEM: 12 steps x 200 candidates x 5 iterations (PlaNet: 12 x 1000 x 10).
 """
 
 import argparse
@@ -179,7 +176,7 @@ def validate(args):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
 
 
-# ------------------------------------------------- networks ---------------------------------------------------
+# ------------------------------------------------- networks ---------------------------------------
 def mlp(inp, hidden, out, layers=2):
     mods, d = [], inp
     for _ in range(layers):
@@ -216,9 +213,10 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
-    (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of
-    transposed convolutions; the linear layer puts features on the grid directly.)"""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed
+    conv up, one conv (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is
+    hard for a deep stack of transposed convolutions; the linear layer puts features on the grid
+    directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -242,7 +240,8 @@ class Decoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or Gaussian)."""
+    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or
+    Gaussian)."""
 
     def __init__(self, embed_dim, act_dim, deter, stoch, classes, hidden, latent):
         super().__init__()
@@ -258,7 +257,8 @@ class RSSM(nn.Module):
         return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.z_dim, device=device)
 
     def sample(self, stats, mode=False):
-        """z from the prior's or posterior's statistics; straight-through one-hot for categorical latents."""
+        """z from the prior's or posterior's statistics; straight-through one-hot for categorical
+        latents."""
         if self.latent == "categorical":
             logits = stats.reshape(*stats.shape[:-1], self.stoch, self.classes)
             if mode:
@@ -276,14 +276,16 @@ class RSSM(nn.Module):
         return h, self.sample(prior, mode=not sample), prior
 
     def obs_step(self, h, z, action, embed, sample=True):
-        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats, prior_stats)."""
+        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats,
+        prior_stats)."""
         h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
         prior = self.prior_net(h)
         post = self.post_net(torch.cat([h, embed], -1))
         return h, self.sample(post, mode=not sample), post, prior
 
     def observe(self, embed, prev_action, is_first):
-        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z, post, prior."""
+        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z,
+        post, prior."""
         B, T = embed.shape[:2]
         h, z = self.initial(B, embed.device)
         out = {"h": [], "z": [], "post": [], "prior": []}
@@ -309,7 +311,7 @@ class Actor(nn.Module):
             probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
             return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
-        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
+        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # std ~ 1 at init
         return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
 
     def mode(self, feat):
@@ -330,9 +332,10 @@ class WorldModel(nn.Module):
         self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
 
 
-# ------------------------------------------------- the maths --------------------------------------------------
+# ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p -
+    sg(p)."""
     probs = torch.softmax(logits, -1)
     u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
@@ -346,7 +349,8 @@ def gaussian_stats(stats):
 
 
 def latent_dist(stats, latent, classes):
-    """The distribution over z given the prior's or posterior's statistics (independent over the variables)."""
+    """The distribution over z given the prior's or posterior's statistics (independent over the
+    variables)."""
     if latent == "categorical":
         return td.Independent(td.OneHotCategorical(logits=stats.reshape(*stats.shape[:-1], -1, classes)), 1)
     return td.Independent(td.Normal(*gaussian_stats(stats)), 1)
@@ -355,12 +359,13 @@ def latent_dist(stats, latent, classes):
 def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32):
     """KL balancing with free nats (DreamerV2, eq. 2 and section 2.2):
 
-        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
+        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)),
+        free)
 
-    `post` and `prior` are the statistics of q(z_t | h_t, x_t) and p(z_t | h_t), shape (..., stoch * classes) of
-    logits for categorical latents. Both terms have the value of KL(q || p), but the prior receives `balance` and
-    the posterior `1 - balance` of the gradient; below `free` nats the mean is clamped and passes no gradient.
-    Returns (loss, mean KL value).
+    `post` and `prior` are the statistics of q(z_t | h_t, x_t) and p(z_t | h_t), shape (..., stoch *
+    classes) of logits for categorical latents. Both terms have the value of KL(q || p), but the
+    prior receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats the
+    mean is clamped and passes no gradient. Returns (loss, mean KL value).
     """
     def kl(q, p):
         return td.kl_divergence(latent_dist(q, latent, classes), latent_dist(p, latent, classes)).mean()
@@ -371,7 +376,8 @@ def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32
 
 
 def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they
+    are."""
     return torch.sign(x) * torch.log1p(x.abs())
 
 
@@ -381,11 +387,15 @@ def symexp(x):
 
 
 def lambda_return(rewards, values, discounts, lambda_):
-    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
+    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
+    R_{t+1}), R_H = v_H.
 
-    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0 .. s_H.
-    Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the discounted return
-    bootstrapped with v_H.
+    Indexing as DreamerV3: r_t and d_t are predicted at s_{t+1}, so R_t pairs with pi(s_t)
+    (DreamerV2's code shifts instead: reward[:-1], disc[:-1], target[1:]).
+
+    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
+    .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
+    discounted return bootstrapped with v_H.
     """
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
     returns, R = [], values[-1]
@@ -397,7 +407,8 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through
+    it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -408,7 +419,7 @@ def frozen(module):
             p.requires_grad_(True)
 
 
-# ------------------------------------------------- the agent --------------------------------------------------
+# ------------------------------------------------- the agent --------------------------------------
 class Dreamer(nn.Module):
     """World model + actor + critic (+ slow target critic), with one optimizer each."""
 
@@ -450,8 +461,9 @@ class Dreamer(nn.Module):
         return loss, metrics, states
 
     def imagine(self, h, z):
-        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and per-step
-        actions, log-probabilities and entropies (H, N, ...) of the policy at s_0 .. s_{H-1}."""
+        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and
+        per-step actions, log-probabilities and entropies (H, N, ...) of the policy at s_0 ..
+        s_{H-1}."""
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for _ in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
@@ -465,7 +477,8 @@ class Dreamer(nn.Module):
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, h, z, cont_start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
+        """Actor and critic losses from imagined trajectories; world-model parameters get no
+        gradient."""
         a = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(h, z)
@@ -489,20 +502,23 @@ class Dreamer(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near
-        1 then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300
+        among returns near 1 then costs the regression ln(301) ~ 5.7, not 300), the output itself
+        otherwise."""
         out = critic(feat).squeeze(-1)
         return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
-        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S).
+        Dividing the actor's returns by it keeps the entropy bonus comparable across reward scales,
+        and small returns are not blown up."""
         low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
         self.return_scale.mul_(0.99).add_(0.01 * (high - low))
         return self.return_scale.clamp(min=1.0)
 
     def update(self, batch):
-        """One training step: world model on the batch, then actor and critic from all B*T posterior states."""
+        """One training step: world model on the batch, then actor and critic from all B*T posterior
+        states."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
         if self.args.planner == "actor":
@@ -522,7 +538,8 @@ class Dreamer(nn.Module):
 
     @torch.no_grad()
     def act(self, obs, state, explore):
-        """Update the belief with a real observation (1, ...) and choose an action (1, A) in [-1, 1] or one-hot."""
+        """Update the belief with a real observation (1, ...) and choose an action (1, A) in [-1, 1]
+        or one-hot."""
         h, z, prev_action = state
         h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
         if self.args.planner == "cem":
@@ -532,10 +549,12 @@ class Dreamer(nn.Module):
 
     @torch.no_grad()
     def cem(self, h, z, explore):
-        """PlaNet's planner: refit a distribution over action sequences to the top candidates under the model.
+        """PlaNet's planner: refit a distribution over action sequences to the top candidates under
+        the model.
 
-        Score of a sequence = sum_t P(still running) * predicted r_t. Continuous actions: a Gaussian per step,
-        clipped to [-1, 1]; discrete actions: a categorical per step refit to the elites' action frequencies.
+        Score of a sequence = sum_t P(still running) * predicted r_t. Continuous actions: a Gaussian
+        per step, clipped to [-1, 1]; discrete actions: a categorical per step refit to the elites'
+        action frequencies.
         """
         a, A = self.args, self.act_dim
         N, H = a.cem_candidates, a.cem_horizon
@@ -565,9 +584,10 @@ class Dreamer(nn.Module):
         return first.clamp(-1, 1)
 
 
-# ------------------------------------------------- data -------------------------------------------------------
+# ------------------------------------------------- data -------------------------------------------
 class Replay:
-    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows sampled uniformly."""
+    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows drawn
+    uniformly, or a share of them around a row with a nonzero reward."""
 
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
@@ -584,8 +604,9 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
-        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero
+        reward at a uniformly random position (a deviation for sparse rewards: the uniform draw
+        rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
@@ -629,7 +650,8 @@ def env_kwargs(args):
 
 
 def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success'] when the env reports it)."""
+    """Mode actions; returns mean return and success rate (info['success'] when the env reports
+    it)."""
     returns, successes = [], []
     for i in range(episodes):
         obs, info = env.reset(seed=seed + i)
@@ -645,9 +667,10 @@ def evaluate(agent, env, episodes, device, seed):
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
-    same episode); filter the first `context` frames, then predict the rest open loop (prior only, the episode's
-    real actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models
+    can be shown the same episode); filter the first `context` frames, then predict the rest open
+    loop (prior only, the episode's real actions). Returns real and predicted observations (steps,
+    ...) as numpy arrays."""
     obs, _ = env.reset(seed=seed)
     obs = as_obs(obs)
     frames, actions = [obs], []
@@ -711,7 +734,7 @@ def save_open_loop_figure(real, pred, path, context=5, title=""):
     plt.close(fig)
 
 
-# ------------------------------------------------- logging and checkpoints ------------------------------------
+# ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
               "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
               "actor_entropy", "imag_return"]
@@ -739,7 +762,7 @@ def load_checkpoint(path, agent, replay, rng):
     return state["counters"]
 
 
-# ------------------------------------------------- main -------------------------------------------------------
+# ------------------------------------------------- main -------------------------------------------
 def main(args):
     validate(args)
     if args.threads:

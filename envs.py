@@ -1,18 +1,21 @@
 """Environments and offline datasets shared by the four algorithm scripts.
 
-Three small tasks, each the one a paper in this project was tested on, simplified so that it trains on a CPU:
+Three small tasks, each the one a paper in this project was tested on, simplified so that it trains
+on a CPU:
 
-- ``HiddenOrderBalls-v0``: TransDreamer's hidden order discovery memory task (Chen et al. 2022, arXiv:2202.09481),
-  a top-down grid version of the authors' MiniGrid ``OrderMemoryLargeS8N*`` task.
-- ``CarFollowing-v0``: SPLT Transformer's stochastic car-following task (Villaflor et al. 2022), following the
-  authors' ``toy_car.py``: the lead car either stops at a sign or drives on, which the ego car cannot know.
-- ``FourRooms-v0``: Sutton's four-rooms grid with a goal in the observation, for goal-conditioned decoding with
-  the Trajectory Transformer (Janner et al. 2021, arXiv:2106.02039).
+- ``HiddenOrderBalls-v0``: TransDreamer's hidden order discovery memory task (Chen et al. 2022,
+  arXiv:2202.09481), a top-down grid version of the authors' MiniGrid ``OrderMemoryLargeS8N*`` task.
+- ``CarFollowing-v0``: SPLT Transformer's stochastic car-following task (Villaflor et al. 2022),
+  following the authors' ``toy_car.py``: the lead car either stops at a sign or drives on, which the
+  ego car cannot know.
+- ``FourRooms-v0``: Sutton's four-rooms grid with a goal in the observation, for goal-conditioned
+  decoding with the Trajectory Transformer (Janner et al. 2021, arXiv:2106.02039).
 
 Offline data uses one format, the D4RL dictionary (``observations``, ``actions``, ``rewards``,
 ``next_observations``, ``terminals``, ``timeouts``; one row per transition): ``collect_dataset``,
-``save_dataset`` / ``load_dataset``, ``split_episodes`` and ``load_minari`` (Minari is D4RL's maintained successor).
-``make_env`` builds any of the three or any Gymnasium id (MuJoCo tasks included). This module holds no learning code.
+``save_dataset`` / ``load_dataset``, ``split_episodes`` and ``load_minari`` (Minari is D4RL's
+maintained successor). ``make_env`` builds any of the three or any Gymnasium id (MuJoCo tasks
+included). This module holds no learning code.
 """
 
 import os
@@ -41,7 +44,7 @@ def _check_render_mode(render_mode):
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
 
 
-# -------------------- HiddenOrderBalls-v0 -----------------------------------------------------------------------
+# -------------------- HiddenOrderBalls-v0 ---------------------------------------------------------
 BALL_COLOURS = np.array([(0, 0, 255), (0, 200, 0), (160, 160, 160), (255, 0, 255), (255, 140, 0), (128, 0, 200)],
                         dtype=np.uint8)  # blue, green, grey, magenta, orange, purple
 AGENT_COLOUR = np.array((255, 0, 0), dtype=np.uint8)  # red
@@ -52,10 +55,11 @@ MIN_BALL_DISTANCE = 3  # Manhattan distance between any two balls
 class HiddenOrderBalls(gym.Env):
     """Collect the balls in a hidden order that the agent can only discover by trial and remember.
 
-    Every reset draws ball cells (pairwise Manhattan distance >= 3, never the start cell) and a hidden order.
-    Stepping onto the next ball of the order pays +3 (once per position per round) and removes it; stepping onto
-    another ball costs nothing but restores every ball, resets progress and returns the agent to the cell it came
-    from. Collecting all balls completes a round: every position pays again, balls reappear, the agent restarts.
+    Every reset draws ball cells (pairwise Manhattan distance >= 3, never the start cell) and a
+    hidden order. Stepping onto the next ball of the order pays +3 (once per position per round) and
+    removes it; stepping onto another ball costs nothing but restores every ball, resets progress
+    and returns the agent to the cell it came from. Collecting all balls completes a round: every
+    position pays again, balls reappear, the agent restarts.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -84,7 +88,8 @@ class HiddenOrderBalls(gym.Env):
         self.action_space = spaces.Discrete(4)
 
     def _systematic_placement(self, cells):
-        """Depth-first search for num_balls cells of `cells` (in the given order) at the required spacing."""
+        """Depth-first search for num_balls cells of `cells` (in the given order) at the required
+        spacing."""
         chosen = []
 
         def extend(start):
@@ -179,10 +184,11 @@ class HiddenOrderBalls(gym.Env):
 def hidden_order_expert(env, memory=True, seed=0):
     """A scripted HiddenOrderBalls policy, `policy(obs) -> action`, for reference returns.
 
-    It walks shortest paths (around the other balls) to a chosen ball, reading the unwrapped env's ball cells,
-    visible balls, agent cell and progress, but never `order`. With `memory` it remembers, within the episode,
-    which ball was right or wrong at each position of the order and picks the right one or an untried one; without
-    it the next ball is drawn at random from those on the grid. Call it once per step, after reset and each step.
+    It walks shortest paths (around the other balls) to a chosen ball, reading the unwrapped env's
+    ball cells, visible balls, agent cell and progress, but never `order`. With `memory` it
+    remembers, within the episode, which ball was right or wrong at each position of the order and
+    picks the right one or an untried one; without it the next ball is drawn at random from those on
+    the grid. Call it once per step, after reset and each step.
     """
     u, rng = env.unwrapped, np.random.default_rng(seed)
     state = {}
@@ -221,14 +227,16 @@ def hidden_order_expert(env, memory=True, seed=0):
     return policy
 
 
-# -------------------- CarFollowing-v0 ---------------------------------------------------------------------------
+# -------------------- CarFollowing-v0 -------------------------------------------------------------
 class CarFollowing(gym.Env):
-    """Follow a lead car that, unknown to the ego car, either stops at a sign at x = 70 m or drives on.
+    """Follow a lead car that, unknown to the ego car, either stops at a sign at x = 70 m or drives
+    on.
 
-    State ``[ego_x, ego_v, lead_x, lead_v]``; action: ego acceleration in [-1, 1]. Reward ``dt * ego_v`` per step;
-    a gap ``lead_x - ego_x <= 5`` is a crash: -100 and termination. 40 steps of 0.25 s (truncation).
-    The stopping lead brakes whenever it is inside its stopping distance of the sign and accelerates otherwise,
-    so it creeps towards and past the sign at 1-2 m/s (the authors' rule; a full stop would let it drive on).
+    State ``[ego_x, ego_v, lead_x, lead_v]``; action: ego acceleration in [-1, 1]. Reward ``dt *
+    ego_v`` per step; a gap ``lead_x - ego_x <= 5`` is a crash: -100 and termination. 40 steps of
+    0.25 s (truncation). The stopping lead brakes whenever it is inside its stopping distance of the
+    sign and accelerates otherwise, so it creeps towards and past the sign at 1-2 m/s (the authors'
+    rule; a full stop would let it drive on).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -244,7 +252,8 @@ class CarFollowing(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
 
     def reset(self, *, seed=None, options=None):
-        """`options={"lead_stops": bool}` forces the lead's mode for this episode (the evaluation protocol)."""
+        """`options={"lead_stops": bool}` forces the lead's mode for this episode (the evaluation
+        protocol)."""
         super().reset(seed=seed)
         self.ego_x, self.ego_v = 0.0, self.max_v
         self.lead_x = float(self.np_random.uniform(10.0, 20.0))
@@ -293,10 +302,11 @@ class CarFollowing(gym.Env):
 
 
 def idm_action(obs, headway):
-    """Intelligent Driver Model acceleration for the ego car; `headway` scales the time gap T (the driver's care).
+    """Intelligent Driver Model acceleration for the ego car; `headway` scales the time gap T (the
+    driver's care).
 
-    s* = s0 + v T headway + v (v - v_lead) / (2 sqrt(a b)),  acc = a (1 - (v / v0)^4 - (s* / gap)^2),
-    gap = lead_x - ego_x - 5; clipped to +-0.99. Returns a float32 array of shape (1,).
+    s* = s0 + v T headway + v (v - v_lead) / (2 sqrt(a b)),  acc = a (1 - (v / v0)^4 - (s* /
+    gap)^2), gap = lead_x - ego_x - 5; clipped to +-0.99. Returns a float32 array of shape (1,).
     """
     v0, T, a, b, delta, s0 = 10.0, 1.5, 1.0, 1.0, 4.0, 2.0
     ego_x, v, lead_x, lead_v = (float(x) for x in obs)
@@ -307,7 +317,8 @@ def idm_action(obs, headway):
 
 
 class NoisyIDM:
-    """IDM driver for data collection: a new headway ~ U(0, 7) each episode (or a fixed one), N(0, 0.01^2) noise."""
+    """IDM driver for data collection: a new headway ~ U(0, 7) each episode (or a fixed one), N(0,
+    0.01^2) noise."""
 
     def __init__(self, headway=None, noise=0.01):
         self.fixed_headway, self.noise, self.headway = headway, noise, headway
@@ -320,15 +331,17 @@ class NoisyIDM:
 
 
 def car_following_dataset(num_steps=100_000, seed=0, headway=None):
-    """IDM driving data: a mix of careful and reckless drivers (headway ~ U(0, 7)), or one driver (`headway`)."""
+    """IDM driving data: a mix of careful and reckless drivers (headway ~ U(0, 7)), or one driver
+    (`headway`)."""
     return collect_dataset(CarFollowing(), NoisyIDM(headway), num_steps, seed)
 
 
 def car_following_protocol(policy, num_episodes=100):
-    """The planners' evaluation protocol: episode i is seeded with i and its lead stops iff i is even.
+    """The planners' evaluation protocol: episode i is seeded with i and its lead stops iff i is
+    even.
 
-    `policy(obs) -> action`; it may keep state and have a `reset()` method, called before each episode.
-    Returns (returns, crashed): one float and one bool per episode.
+    `policy(obs) -> action`; it may keep state and have a `reset()` method, called before each
+    episode. Returns (returns, crashed): one float and one bool per episode.
     """
     env, returns, crashed = CarFollowing(), [], []
     for i in range(num_episodes):
@@ -344,7 +357,7 @@ def car_following_protocol(policy, num_episodes=100):
     return returns, crashed
 
 
-# -------------------- FourRooms-v0 ------------------------------------------------------------------------------
+# -------------------- FourRooms-v0 ----------------------------------------------------------------
 FOUR_ROOMS_LAYOUT = (
     "###########",
     "#....#....#",
@@ -361,7 +374,8 @@ FOUR_ROOMS_LAYOUT = (
 
 
 class FourRooms(gym.Env):
-    """Four rooms joined by four doorways; reach the goal. Observation ``[agent_row, agent_col, goal_row, goal_col]``.
+    """Four rooms joined by four doorways; reach the goal. Observation ``[agent_row, agent_col,
+    goal_row, goal_col]``.
 
     Reward 1 and termination on the goal, 0 otherwise; truncation after `max_steps` steps.
     """
@@ -421,7 +435,8 @@ class FourRooms(gym.Env):
 
 
 class FourRoomsDriver:
-    """Data policy: per episode, a random walk or (50%) a shortest-path walk that moves at random 20% of the time."""
+    """Data policy: per episode, a random walk or (50%) a shortest-path walk that moves at random
+    20% of the time."""
 
     def __init__(self, env):
         self.env, self.dist_cache, self.greedy = env, {}, False
@@ -441,20 +456,23 @@ class FourRoomsDriver:
 
 
 def four_rooms_dataset(num_steps=100_000, seed=0):
-    """Random-walk and noisy shortest-path episodes on FourRooms-v0 (goals for hindsight relabelling)."""
+    """Random-walk and noisy shortest-path episodes on FourRooms-v0 (goals for hindsight
+    relabelling)."""
     env = FourRooms()
     return collect_dataset(env, FourRoomsDriver(env), num_steps, seed)
 
 
-# -------------------- Offline datasets (D4RL format) ------------------------------------------------------------
+# -------------------- Offline datasets (D4RL format) ----------------------------------------------
 DATASET_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 
 
 def collect_dataset(env, policy, num_steps, seed=0):
-    """Run `policy(obs, rng) -> action` for `num_steps` steps, resetting at episode ends; D4RL dictionary.
+    """Run `policy(obs, rng) -> action` for `num_steps` steps, resetting at episode ends; D4RL
+    dictionary.
 
-    If the policy has a `reset(rng)` method it is called at the start of every episode. The last transition is
-    marked as a timeout when the collection cuts an episode short, so `split_episodes` sees it end.
+    If the policy has a `reset(rng)` method it is called at the start of every episode. The last
+    transition is marked as a timeout when the collection cuts an episode short, so `split_episodes`
+    sees it end.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1, got {num_steps}")
@@ -480,7 +498,8 @@ def collect_dataset(env, policy, num_steps, seed=0):
 
 
 def _validated(data, where):
-    """Check the D4RL keys, lengths and values; return float arrays as float32 and the end flags as bool."""
+    """Check the D4RL keys, lengths and values; return float arrays as float32 and the end flags as
+    bool."""
     out = {}
     for k in DATASET_KEYS:
         if k not in data:
@@ -500,7 +519,8 @@ def _validated(data, where):
 
 
 def save_dataset(path, data):
-    """Write `data` to `path` (.npz) atomically: a temporary file in the same folder, then a rename."""
+    """Write `data` to `path` (.npz) atomically: a temporary file in the same folder, then a
+    rename."""
     data = _validated(data, f"dataset for {path}")
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -515,7 +535,8 @@ def save_dataset(path, data):
 
 
 def load_dataset(path):
-    """Read a dataset written by `save_dataset` (or any .npz with the D4RL keys); ValueError naming any problem."""
+    """Read a dataset written by `save_dataset` (or any .npz with the D4RL keys); ValueError naming
+    any problem."""
     if not os.path.isfile(path):
         raise ValueError(f"dataset file {path!r} does not exist")
     try:
@@ -527,7 +548,8 @@ def load_dataset(path):
 
 
 def split_episodes(data):
-    """One dictionary per episode, cut after every terminal or timeout (a trailing unfinished piece included)."""
+    """One dictionary per episode, cut after every terminal or timeout (a trailing unfinished piece
+    included)."""
     ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
     bounds = [0, *ends.tolist()] + ([len(data["terminals"])] if len(ends) == 0 or ends[-1] < len(data["terminals"])
                                     else [])
@@ -535,7 +557,8 @@ def split_episodes(data):
 
 
 def load_minari(dataset_id):
-    """Convert a Minari dataset (e.g. ``mujoco/hopper/medium-v0``) that is on this machine to the D4RL dictionary."""
+    """Convert a Minari dataset (e.g. ``mujoco/hopper/medium-v0``) that is on this machine to the
+    D4RL dictionary."""
     try:
         import minari
     except ImportError as e:
@@ -556,9 +579,10 @@ def load_minari(dataset_id):
     return _validated({k: np.concatenate(v) for k, v in rows.items()}, f"Minari dataset {dataset_id!r}")
 
 
-# -------------------- make_env ----------------------------------------------------------------------------------
+# -------------------- make_env --------------------------------------------------------------------
 class CheckedActions(gym.ActionWrapper):
-    """Raise a ValueError, naming the space, for an action outside it (Gymnasium's own envs often accept any)."""
+    """Raise a ValueError, naming the space, for an action outside it (Gymnasium's own envs often
+    accept any)."""
 
     def action(self, action):
         space = self.action_space
@@ -572,7 +596,8 @@ class CheckedActions(gym.ActionWrapper):
 
 
 def make_env(env_id, seed=None, **kwargs):
-    """Build a project env or any registered Gymnasium env; with a seed, reset it and seed its action space."""
+    """Build a project env or any registered Gymnasium env; with a seed, reset it and seed its
+    action space."""
     if env_id not in gym.registry:
         raise ValueError(f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} or a "
                          f"registered Gymnasium id such as InvertedPendulum-v5, Hopper-v5, Pendulum-v1")

@@ -1,41 +1,52 @@
-"""SPLT Transformer: separated policy and world latents, and robust max-min planning over every latent pair.
+"""SPLT Transformer: separate policy and world latents, robust max-min planning over every pair.
 
-Paper: "Addressing Optimism Bias in Sequence Modeling for Reinforcement Learning", Adam Villaflor, Zhe Huang,
-Swapnil Pande, John Dolan, Jeff Schneider, ICML 2022 (PMLR 162). Reference implementation checked against:
-avillaflor/SPLT-transformer (`src/splt_models/splt_transformer.py`, `src/models/bundled_transformer.py`,
-`src/search/ma_trajectory_core.py`, `src/envs/toy_car/toy_car.py`).
+Paper: "Addressing Optimism Bias in Sequence Modeling for Reinforcement Learning", Adam Villaflor,
+Zhe Huang, Swapnil Pande, John Dolan, Jeff Schneider, ICML 2022 (PMLR 162). Reference implementation
+checked against: avillaflor/SPLT-transformer (`src/splt_models/splt_transformer.py`,
+`src/models/bundled_transformer.py`, `src/search/ma_trajectory_core.py`,
+`src/envs/toy_car/toy_car.py`).
 
 Implementation details:
- 1. A window is K transitions (default 10) read as 2K tokens `s_0, a_0, s_1, a_1, ...`; states and actions are
-    z-scored with dataset statistics and embedded by one linear layer each, then LayerNorm, plus learned
-    positions. Rewards and returns are never inputs.
- 2. Four transformers of one class (pre-LN, nanoGPT blocks): a world encoder and a policy encoder that see the
-    whole window (no causal mask), a world decoder and a policy decoder that are causal.
- 3. Latents are bits. Each encoder averages its outputs over the window's tokens and maps them to `n_bits`
-    logits; p = sigmoid(logits), z ~ Bernoulli(p) with a straight-through gradient z = z_hard + (p - sg(p)).
-    Each bit selects one of two learned vectors; their mean goes through Linear + LayerNorm and is added to every
-    token of its decoder (world bits to the world decoder, policy bits to the policy decoder).
- 4. Policy decoder: from the token of s_t, the action a_t (the mean of a unit-variance Gaussian in z-scored
-    units). World decoder: from the token of a_t, the next state as a residual s_{t+1} - s_t, the reward r_t and
-    the return-to-go V_t = sum_{k>t} gamma^(k-t-1) r_k (gamma 0.99), each z-scored.
- 5. Loss: sum over dims of squared z-scored errors (the unit-variance Gaussian NLL up to constants), action term
-    weighted 5, averaged over the valid steps of the window, plus beta * KL(Bernoulli(p) || Bernoulli(1/2)) summed
-    over bits, for both latents. AdamW lr 1e-4 (0.9, 0.95), weight decay 0.1 on matrices only, clip 1.0.
- 6. Planning: `all_latent_codes` enumerates every policy code i and world code j; all 2^(n_pi + n_w) pairs are
-    rolled out together as one batch for `horizon` steps from the last `context` real transitions, alternating
-    the policy decoder (action means) and the world decoder (next-state means), latents fixed over the rollout.
-    Score = sum_{t<h} gamma^t r_t + gamma^h V_{h-1}; `robust_choice` takes argmax_i min_j score[i, j]
-    (`--aggregate max|mean` for the optimistic and averaging alternatives); the first action is executed and the
-    plan redone every environment step.
+ 1. A window is K transitions (default 10) read as 2K tokens `s_0, a_0, s_1, a_1, ...`; states and
+    actions are z-scored with dataset statistics and embedded by one linear layer each, then
+    LayerNorm, plus learned positions. Rewards and returns are never inputs.
+ 2. Four transformers of one class (pre-LN, nanoGPT blocks): a world encoder and a policy encoder
+    that see the whole window (no causal mask), a world decoder and a policy decoder that are
+    causal.
+ 3. Latents are bits. Each encoder averages its outputs over the window's tokens and maps them to
+    `n_bits` logits; p = sigmoid(logits), z ~ Bernoulli(p) with a straight-through gradient z =
+    z_hard + (p - sg(p)). Each bit selects one of two learned vectors; their mean goes through
+    Linear + LayerNorm and is added to every token of its decoder (world bits to the world decoder,
+    policy bits to the policy decoder).
+ 4. Policy decoder: from the token of s_t, the action a_t (the mean of a unit-variance Gaussian in
+    z-scored units). World decoder: from the token of a_t, the next state as a residual s_{t+1} -
+    s_t, the reward r_t and the return-to-go V_t = sum_{k>t} gamma^(k-t-1) r_k (gamma 0.99), each
+    z-scored.
+ 5. Loss: sum over dims of squared z-scored errors (the unit-variance Gaussian NLL up to constants),
+    action term weighted 5, averaged over the valid steps of the window, plus beta * KL(Bernoulli(p)
+    || Bernoulli(1/2)) summed over bits, for both latents. AdamW (0.9, 0.95), lr 3e-4 with linear
+    warm-up and cosine decay to 10%, weight decay 0.1 on matrices only, clip 1.0.
+ 6. Planning: `all_latent_codes` enumerates every policy code i and world code j; all 2^(n_pi + n_w)
+    pairs are rolled out together as one batch for `horizon` steps from the last `context` real
+    transitions, alternating the policy decoder (action means) and the world decoder (next-state
+    means), latents fixed over the rollout. Score = sum_{t<h} gamma^t r_t + gamma^h V_{h-1};
+    `robust_choice` takes argmax_i min_j score[i, j] (`--aggregate max|mean` for the optimistic and
+    averaging alternatives); the first action is executed and the plan redone every environment
+    step.
 
-Deviations: both decoders keep a key-value cache during planning, so every planned token costs one position
-(the reference recomputes the whole window for every step and crops it to the last `context` transitions as the
-plan grows; here the context stays put and the window is `context + horizon` <= K transitions, the length trained
-on). The KL is computed in nats from the logits with log-sigmoids, which is finite for any logit (the reference
-computes it in bits from p and can take log 0). Encoder averages and the loss skip padding past an episode's end.
-Default sizes are smaller than the paper's (2 layers of 64-d instead of 4 of 128-d, batch 64 instead of 256)
-so that training takes minutes on a laptop CPU; `--n-layer 4 --n-embd 128 --n-head 8 --batch-size 256` is the
-paper's size.
+Deviations from the paper and the reference code:
+ - Both decoders keep a key-value cache during planning, so every planned token costs one position
+   (the reference recomputes the window for every step; its D4RL planner crops it to the last
+   `context` transitions, its toy-car planner keeps the whole window). Here the window is `context +
+   horizon` <= K, the trained length.
+ - The KL in nats from the logits with log-sigmoids, finite for any logit (the reference: in bits
+   from p).
+ - Encoder averages and the loss skip padding past an episode's end.
+ - lr 3e-4 with warm-up and cosine decay (the reference: 1e-4, constant).
+ - Smaller default sizes (2 layers of 64-d, batch 64) than the paper's (4 of 128-d, 8 heads, batch
+   256: `--n-layer 4 --n-embd 128 --n-head 8 --batch-size 256`), so that training takes minutes on a
+   laptop CPU.
+Docs and results: docs/splt.md.
 """
 
 import argparse
@@ -64,7 +75,7 @@ def arg(default, help):
 @dataclass
 class Args:
     dataset: str = arg("car_following", "car_following | PATH.npz (D4RL keys) | minari:ID")
-    env_id: str = arg("", "env to evaluate in (default: CarFollowing-v0 for the built-in dataset)")
+    env_id: str = arg("", "env to evaluate in: needed for a file or Minari dataset; a built-in one uses its own")
     dataset_steps: int = arg(100_000, "transitions generated for the built-in dataset")
     seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
     device: str = arg("auto", "auto | cpu | cuda")
@@ -117,42 +128,48 @@ def validate(args):
             raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     if args.dataset != "car_following" and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
         raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
+    if args.dataset == "car_following" and args.env_id not in ("", "CarFollowing-v0"):
+        raise ValueError(f"--env-id: the built-in dataset car_following is evaluated in CarFollowing-v0, its own "
+                         f"env; --env-id {args.env_id} is for --dataset PATH.npz or minari:ID")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
 
 
-# ------------------------------------------------- latent maths -----------------------------------------------
+# ------------------------------------------------- latent maths -----------------------------------
 def all_latent_codes(n_bits):
-    """Every binary code of `n_bits` bits, (2^n_bits, n_bits) float, in counting order: row k is k written in
-    binary with the first column the most significant bit (000, 001, 010, ...)."""
+    """Every binary code of `n_bits` bits, (2^n_bits, n_bits) float, in counting order: row k is k
+    written in binary with the first column the most significant bit (000, 001, 010, ...)."""
     k = torch.arange(2 ** n_bits)
     return ((k[:, None] >> torch.arange(n_bits - 1, -1, -1)) & 1).float()
 
 
 def bernoulli_kl(logits):
-    """KL(Bernoulli(p) || Bernoulli(1/2)) per bit, in nats, with p = sigmoid(logits):
-    p log p + (1 - p) log(1 - p) + log 2. Uses log p = logsigmoid(l), log(1 - p) = logsigmoid(-l), so it is
-    finite for every logit: 0 at p = 1/2, log 2 as p -> 0 or 1. Its gradient is d/dl = l p (1 - p)."""
+    """KL(Bernoulli(p) || Bernoulli(1/2)) per bit, in nats, with p = sigmoid(logits): p log p + (1 -
+    p) log(1 - p) + log 2. Uses log p = logsigmoid(l), log(1 - p) = logsigmoid(-l), so it is finite
+    for every logit: 0 at p = 1/2, log 2 as p -> 0 or 1. Its gradient is d/dl = l p (1 - p)."""
     p = torch.sigmoid(logits)
     return p * F.logsigmoid(logits) + (1 - p) * F.logsigmoid(-logits) + math.log(2.0)
 
 
 def straight_through_bits(logits):
-    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of p."""
+    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of
+    p."""
     p = torch.sigmoid(logits)
     return torch.bernoulli(p.detach()) + (p - p.detach())
 
 
 def robust_choice(returns, aggregate="min"):
-    """returns[i, j]: score of policy code i under world code j. SPLT picks argmax_i min_j returns[i, j]: the
-    policy whose worst world is best. `max` is the optimistic choice (argmax_i max_j), `mean` averages worlds."""
+    """returns[i, j]: score of policy code i under world code j. SPLT picks argmax_i min_j
+    returns[i, j]: the policy whose worst world is best. `max` is the optimistic choice (argmax_i
+    max_j), `mean` averages worlds."""
     per_policy = {"min": lambda r: r.min(1).values, "max": lambda r: r.max(1).values,
                   "mean": lambda r: r.mean(1)}[aggregate](returns)
     return int(per_policy.argmax())
 
 
 def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an episode)."""
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
+    episode)."""
     values, running = np.zeros(len(rewards), np.float64), 0.0
     for t in reversed(range(len(rewards))):
         values[t] = running
@@ -160,7 +177,7 @@ def returns_to_go(rewards, gamma):
     return values.astype(np.float32)
 
 
-# ------------------------------------------------- networks ---------------------------------------------------
+# ------------------------------------------------- networks ---------------------------------------
 class SelfAttention(nn.Module):
     def __init__(self, n_embd, n_head, dropout):
         super().__init__()
@@ -168,7 +185,8 @@ class SelfAttention(nn.Module):
         self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
 
     def forward(self, x, allowed, past=None):
-        """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = past keys + L; past (k, v) (B, nh, S-L, hs)."""
+        """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = past keys + L; past (k, v) (B,
+        nh, S-L, hs)."""
         B, L, C = x.shape
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
         if past is not None:
@@ -192,8 +210,9 @@ class Block(nn.Module):
 
 
 class Transformer(nn.Module):
-    """Embedded tokens (B, L, C) at positions start.. start+L-1 -> outputs (B, L, C). Causal: token t sees tokens
-    <= t (and a cache of earlier keys/values); non-causal: every valid token sees every valid token."""
+    """Embedded tokens (B, L, C) at positions start.. start+L-1 -> outputs (B, L, C). Causal: token
+    t sees tokens <= t (and a cache of earlier keys/values); non-causal: every valid token sees
+    every valid token."""
 
     def __init__(self, obs_dim, act_dim, n_tokens, n_layer, n_head, n_embd, dropout, causal):
         super().__init__()
@@ -206,16 +225,18 @@ class Transformer(nn.Module):
         self.ln_f = nn.LayerNorm(n_embd)
 
     def embed(self, obs=None, act=None):
-        """z-scored states (B, T, N) and actions (B, T, M) -> interleaved tokens (B, 2T, C): s_0, a_0, s_1, ...
-        With only one of the two, the tokens of that kind alone (used when planning appends one token)."""
+        """z-scored states (B, T, N) and actions (B, T, M) -> interleaved tokens (B, 2T, C): s_0,
+        a_0, s_1, ... With only one of the two, the tokens of that kind alone (used when planning
+        appends one token)."""
         parts = [self.obs_embed(obs) if obs is not None else None, self.act_embed(act) if act is not None else None]
         parts = [p for p in parts if p is not None]
         x = torch.stack(parts, 2).flatten(1, 2) if len(parts) == 2 else parts[0]
         return self.embed_ln(x)
 
     def forward(self, x, start=0, offset=None, cache=None, valid=None):
-        """x (B, L, C) embedded tokens; offset (B, 1, C) a latent embedding added to every token; valid (B, L)
-        bool marks real tokens (the non-causal encoders ignore padding). Returns (outputs, cache)."""
+        """x (B, L, C) embedded tokens; offset (B, 1, C) a latent embedding added to every token;
+        valid (B, L) bool marks real tokens (the non-causal encoders ignore padding). Returns
+        (outputs, cache)."""
         B, L, _ = x.shape
         x = x + self.pos[start:start + L] + (0 if offset is None else offset)
         S = start + L
@@ -231,7 +252,8 @@ class Transformer(nn.Module):
 
 
 class SPLT(nn.Module):
-    """World and policy VAEs over trajectory windows. Normalization statistics live in buffers (`stats`)."""
+    """World and policy VAEs over trajectory windows. Normalization statistics live in buffers
+    (`stats`)."""
 
     def __init__(self, obs_dim, act_dim, stats, args):
         super().__init__()
@@ -264,7 +286,8 @@ class SPLT(nn.Module):
         return (obs - self.obs_mean) / self.obs_std, (act - self.act_mean) / self.act_std
 
     def encode(self, obs_n, act_n, valid):
-        """Window (B, T, .) z-scored, valid (B, T) bool -> world and policy logits (B, n_w), (B, n_pi)."""
+        """Window (B, T, .) z-scored, valid (B, T) bool -> world and policy logits (B, n_w), (B,
+        n_pi)."""
         tok_valid = valid.repeat_interleave(2, 1)  # (B, 2T)
         out = []
         for enc, head in ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits)):
@@ -274,19 +297,22 @@ class SPLT(nn.Module):
         return out
 
     def latent_offset(self, z, which):
-        """Bits z (B, n) -> (B, 1, C): bit k picks bits[1, k] if z_k = 1 else bits[0, k]; mean; Linear + LN."""
+        """Bits z (B, n) -> (B, 1, C): bit k picks bits[1, k] if z_k = 1 else bits[0, k]; mean;
+        Linear + LN."""
         bits, combine = (self.world_bits, self.world_combine) if which == "world" else \
             (self.policy_bits, self.policy_combine)
         chosen = z[..., None] * bits[1] + (1 - z[..., None]) * bits[0]  # (B, n, C)
         return combine(chosen.mean(1))[:, None]
 
     def world_out(self, h):
-        """World decoder outputs at a_t tokens -> (z-scored next-state residual, z-scored r, z-scored V)."""
+        """World decoder outputs at a_t tokens -> (z-scored next-state residual, z-scored r,
+        z-scored V)."""
         y = self.world_head(h)
         return y[..., :self.obs_dim], y[..., self.obs_dim], y[..., self.obs_dim + 1]
 
     def forward(self, obs_n, act_n, valid):
-        """Teacher-forced pass over windows: latents from the encoders, predictions from the decoders."""
+        """Teacher-forced pass over windows: latents from the encoders, predictions from the
+        decoders."""
         world_logits, policy_logits = self.encode(obs_n, act_n, valid)
         z_w, z_pi = straight_through_bits(world_logits), straight_through_bits(policy_logits)
         hp, _ = self.policy_dec(self.policy_dec.embed(obs_n, act_n), offset=self.latent_offset(z_pi, "policy"))
@@ -298,9 +324,9 @@ class SPLT(nn.Module):
 
 
 def splt_loss(out, targets, valid, action_weight, beta):
-    """sum_d ((pred - target) / std)^2 per term (all already z-scored), averaged over valid steps; action term
-    weighted; plus beta * sum_bits KL(Bern(p) || Bern(1/2)) averaged over the batch, for world and policy bits.
-    Returns (total, dict of the pieces)."""
+    """sum_d ((pred - target) / std)^2 per term (all already z-scored), averaged over valid steps;
+    action term weighted; plus beta * sum_bits KL(Bern(p) || Bern(1/2)) averaged over the batch, for
+    world and policy bits. Returns (total, dict of the pieces)."""
     m = valid.float()
     n = m.sum().clamp(min=1)
 
@@ -317,18 +343,19 @@ def splt_loss(out, targets, valid, action_weight, beta):
     return total, pieces
 
 
-# ------------------------------------------------- data -------------------------------------------------------
+# ------------------------------------------------- data -------------------------------------------
 def load_data(args):
     """The D4RL dictionary for --dataset, and the env id to evaluate in."""
     if args.dataset == "car_following":
-        return envs.car_following_dataset(args.dataset_steps, args.seed), args.env_id or "CarFollowing-v0"
+        return envs.car_following_dataset(args.dataset_steps, args.seed), "CarFollowing-v0"
     if args.dataset.startswith("minari:"):
         return envs.load_minari(args.dataset[len("minari:"):]), args.env_id
     return envs.load_dataset(args.dataset), args.env_id
 
 
 def dataset_stats(episodes):
-    """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards, returns."""
+    """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards,
+    returns."""
     cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in ("obs", "act", "diff", "reward", "value")}
     stats = {}
     for k, v in cat.items():
@@ -337,7 +364,8 @@ def dataset_stats(episodes):
 
 
 class Windows:
-    """Training windows of K transitions starting at every step of every episode; padded past its end."""
+    """Training windows of K transitions starting at every step of every episode; padded past its
+    end."""
 
     def __init__(self, data, gamma, K):
         self.K, self.episodes = K, []
@@ -351,7 +379,8 @@ class Windows:
         self.index = [(e, t) for e, ep in enumerate(self.episodes) for t in range(len(ep["reward"]))]
 
     def sample(self, batch_size, rng):
-        """Dict of float tensors (B, K, .) for obs/act/diff and (B, K) for reward/value, plus valid (B, K)."""
+        """Dict of float tensors (B, K, .) for obs/act/diff and (B, K) for reward/value, plus valid
+        (B, K)."""
         first = self.episodes[0]
         out = {k: np.zeros((batch_size, self.K) + first[k].shape[1:], np.float32) for k in first}
         valid = np.zeros((batch_size, self.K), bool)
@@ -388,10 +417,11 @@ def learning_rate(step, args):
     return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
-# ------------------------------------------------- planning ---------------------------------------------------
+# ------------------------------------------------- planning ---------------------------------------
 class Planner:
-    """The robust planner as a policy: `reset()` before an episode, `planner(obs) -> action` every step.
-    After each call, `last_scores` (2^n_pi, 2^n_w) holds the candidates' scores and `last_plan` their rollouts."""
+    """The robust planner as a policy: `reset()` before an episode, `planner(obs) -> action` every
+    step. After each call, `last_scores` (2^n_pi, 2^n_w) holds the candidates' scores and
+    `last_plan` their rollouts."""
 
     def __init__(self, model, args, action_space=None, device="cpu"):
         self.model, self.args, self.space, self.device = model, args, action_space, device
@@ -407,8 +437,9 @@ class Planner:
 
     @torch.no_grad()
     def rollout(self, obs_hist, act_hist, obs):
-        """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h, M), states
-        (R, h + 1, N) of every candidate R = P * W. Each decoder keeps a key-value cache: one token per call."""
+        """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h,
+        M), states (R, h + 1, N) of every candidate R = P * W. Each decoder keeps a key-value cache:
+        one token per call."""
         m, a = self.model, self.args
         R = len(self.z_pi)
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
@@ -460,8 +491,9 @@ class Planner:
 
 
 def evaluate(planner, env_id, episodes):
-    """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the planners'
-    protocol (episode i seeded with i, the lead stops iff i is even); other envs are seeded 10_000 + i."""
+    """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the
+    planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
+    seeded 10_000 + i."""
     steps = [0]
 
     def policy(obs):
@@ -485,7 +517,7 @@ def evaluate(planner, env_id, episodes):
     return returns, crashed, steps[0]
 
 
-# ------------------------------------------------- main -------------------------------------------------------
+# ------------------------------------------------- main -------------------------------------------
 def save_checkpoint(path, model, opt, step, args, rng):
     state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "args": dataclasses.asdict(args),
              "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}

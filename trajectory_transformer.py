@@ -1,39 +1,60 @@
-"""Trajectory Transformer: offline RL, imitation and goal reaching as sequence modelling over discretized tokens.
+"""Trajectory Transformer: offline RL, imitation and goal reaching as modelling of discretized
+tokens.
 
-Paper: "Offline Reinforcement Learning as One Big Sequence Modeling Problem", Michael Janner, Qiyang Li,
-Sergey Levine, 2021, arXiv:2106.02039. Reference implementation checked against: jannerm/trajectory-transformer
-(`trajectory/models/transformers.py`, `trajectory/utils/discretization.py`, `trajectory/search/core.py`).
+Paper: "Offline Reinforcement Learning as One Big Sequence Modeling Problem", Michael Janner, Qiyang
+Li, Sergey Levine, 2021, arXiv:2106.02039. Reference implementation checked against:
+jannerm/trajectory-transformer (`trajectory/models/transformers.py`,
+`trajectory/utils/discretization.py`, `trajectory/search/core.py`).
 
 Implementation details:
- 1. A transition is `[s (N dims), a (M dims), r, V]`, each scalar one token; `V_t = sum_{k>t} gamma^(k-t-1) r_k`
-    is the discounted return-to-go *excluding* r_t (gamma 0.99), computed per episode.
- 2. `Discretizer(data, n_bins, strategy)`: per dimension, quantile bins (equal data mass, the reference's only
-    kind) or uniform bins (equal width); `encode` -> bin index, `decode` -> bin midpoint; values outside the fitted
-    range clip to the end bins. Token id = bin + d * n_bins for dimension d of the transition.
- 3. Episode ends: training windows never cross an episode's end; tokens past the end are padding that the loss
-    masks out (the reference instead fills them with a stop token that stays in the loss; a mask means the model
-    never spends capacity on padding, and planning never needs a stop token).
- 4. GPT in nanoGPT style: pre-LN blocks, learned positions (zero init), causal attention that also hides every
-    value token from every query (the reference's `mask[:, T-1::T] = 0`: value inputs are placeholders when
-    planning), one output head per position within the transition, predicting the bins of the next token.
- 5. Loss: teacher-forced cross-entropy per token, action tokens weighted 5, averaged over unmasked tokens.
-    AdamW (0.9, 0.95), weight decay 0.1 on matrices only, linear warm-up then cosine decay to 10%, clip 1.0.
- 6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context` transitions.
-    Training windows are `context + horizon` transitions, so a plan never runs past the positions it learned.
- 7. Decoding is batched over beams with a key-value cache: each new token costs one position, not a recompute.
-    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token by token;
-      `--decode sample` instead samples the action tokens after the inverse top-p cut (for goal reaching from
-      data that are half random walks, where the most likely action is wrong often enough to trap a
-      deterministic policy).
-    - goal reaching: the goal's state tokens (own embedding and positions) are placed before the trajectory.
-    - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample the action
-      tokens after an inverse top-p cut (drop the least likely bins holding 60% of the mass), take reward and value
-      as expectations over their predicted bins, rank beams by sum_t gamma^t r_t + gamma^T V_T, then decode the
-      next state greedily. The first action of the best beam is executed and the plan is redone every step.
+ 1. A transition is `[s (N dims), a (M dims), r, V]`, each scalar one token; `V_t = sum_{k>t}
+    gamma^(k-t-1) r_k` is the discounted return-to-go *excluding* r_t (gamma 0.99), computed per
+    episode.
+ 2. `Discretizer(data, n_bins, strategy)`: per dimension, quantile bins (equal data mass, the
+    reference's only kind) or uniform bins (equal width); `encode` -> bin index, `decode` -> bin
+    midpoint; values outside the fitted range clip to the end bins. Token id = bin + d * n_bins for
+    dimension d of the transition.
+ 3. Episode ends: training windows never cross an episode's end; tokens past the end are padding
+    that the loss masks out (the reference instead fills them with a stop token that stays in the
+    loss; a mask means the model never spends capacity on padding, and planning never needs a stop
+    token).
+ 4. GPT in nanoGPT style: pre-LN blocks, learned positions (zero init), causal attention that also
+    hides every value token from every query (the reference's `mask[:, T-1::T] = 0`: value inputs
+    are placeholders when planning), one output head per position within the transition, predicting
+    the bins of the next token.
+ 5. Loss: teacher-forced cross-entropy per token, action tokens weighted 5, averaged over unmasked
+    tokens. AdamW (0.9, 0.95), weight decay 0.1 on matrices only, linear warm-up then cosine decay
+    to 10%, clip 1.0.
+ 6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context`
+    transitions. Training windows are `context + horizon` transitions, so a plan never runs past the
+    positions it learned.
+ 7. Decoding is batched over beams with a key-value cache: each new token costs one position, not a
+    recompute.
+    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token
+      by token; `--decode sample` instead samples the action tokens after the inverse top-p cut (for
+      goal reaching from data that are half random walks, where the most likely action is wrong
+      often enough to trap a deterministic policy).
+    - goal reaching: the goal's state tokens (own embedding and positions) are placed before the
+      trajectory.
+    - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample
+      the action tokens after an inverse top-p cut (drop the least likely bins holding 60% of the
+      mass), take reward and value as expectations over their predicted bins, rank beams by
+      sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The first
+      action of the best beam is executed and the plan is redone every step.
 
-Deviations: a loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping the
-input during planning (6); a key-value cache (7) where the reference recomputes the whole prefix for every token;
-the value placeholder of context transitions is the bin of 0 (the model never attends to it either way).
+Deviations from the paper and the reference code:
+ - A loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping
+   the input during planning (6); a key-value cache (7) where the reference recomputes the whole
+   prefix for every token.
+ - The value placeholder of context transitions is the bin of 0 (the model never attends to it
+   either way).
+ - `--termination-penalty` is added to the last reward of a terminal episode, default 0 (the
+   reference replaces that reward with the penalty, -100 on D4RL).
+ - Quantile bins share the rare crash reward of the car data with the slowest driving (bin 0 decodes
+   to -49.6 where the crash pays -99): the planner sees a blurred penalty.
+ - Imitation and goal reaching search only the current action's tokens (the paper: the planned
+   trajectory); with 1-d actions `--decode beam` is then the most likely action.
+Docs and results: docs/trajectory_transformer.md.
 """
 
 import argparse
@@ -62,7 +83,7 @@ def arg(default, help):
 @dataclass
 class Args:
     dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | PATH.npz | minari:ID")
-    env_id: str = arg("", "env to evaluate in (default: the dataset's own env)")
+    env_id: str = arg("", "env to evaluate in: needed for a file or Minari dataset; a built-in one uses its own")
     task: str = arg("offline_rl", "offline_rl | imitation | goal")
     dataset_steps: int = arg(100_000, "transitions generated for the built-in datasets")
     seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
@@ -121,15 +142,20 @@ def validate(args):
     if args.dataset not in builtin and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
         raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing .npz file, "
                          f"got {args.dataset!r}")
+    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0", "four_rooms": "FourRooms-v0"}
+    if args.dataset in own and args.env_id not in ("", own[args.dataset]):
+        raise ValueError(f"--env-id: the built-in dataset {args.dataset} is evaluated in {own[args.dataset]}, "
+                         f"its own env; --env-id {args.env_id} is for --dataset PATH.npz or minari:ID")
     if args.task == "goal" and args.dataset != "four_rooms":
         raise ValueError("--task goal needs --dataset four_rooms (goals are FourRooms cells)")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
 
 
-# ------------------------------------------------- tokens -----------------------------------------------------
+# ------------------------------------------------- tokens -----------------------------------------
 def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an episode)."""
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
+    episode)."""
     values, running = np.zeros(len(rewards), np.float64), 0.0
     for t in reversed(range(len(rewards))):
         values[t] = running
@@ -138,8 +164,9 @@ def returns_to_go(rewards, gamma):
 
 
 class Discretizer:
-    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of the data;
-    uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped); decode(bin) -> midpoint."""
+    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of
+    the data; uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped);
+    decode(bin) -> midpoint."""
 
     def __init__(self, data, n_bins, strategy="quantile"):
         data = np.asarray(data, np.float64)
@@ -153,7 +180,8 @@ class Discretizer:
         self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
 
     def encode(self, x, dims=None):
-        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default: all)."""
+        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default:
+        all)."""
         x = np.asarray(x, np.float64)
         dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
         bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1 for i, d in enumerate(dims)], -1)
@@ -179,8 +207,8 @@ class Discretizer:
 def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
     """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D).
 
-    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's hindsight goal,
-    the agent's final position of the episode, is returned beside it."""
+    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's
+    hindsight goal, the agent's final position of the episode, is returned beside it."""
     episodes, goals = [], []
     for ep in envs.split_episodes(data):
         rewards = ep["rewards"].astype(np.float64) + termination_penalty * ep["terminals"]
@@ -196,18 +224,21 @@ def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
 
 
 def token_weights(obs_dim, act_dim, action_weight):
-    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1, value 1."""
+    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1,
+    value 1."""
     return np.array([1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0], np.float32)
 
 
 def token_ids(bins, start, D, n_bins):
-    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) * n_bins."""
+    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) *
+    n_bins."""
     positions = torch.arange(start, start + bins.shape[-1], device=bins.device)
     return bins + (positions % D) * n_bins
 
 
 class Windows:
-    """Training windows of `length` transitions, starting at every step of every episode; padded past the end."""
+    """Training windows of `length` transitions, starting at every step of every episode; padded
+    past the end."""
 
     def __init__(self, episodes, discretizer, length, goals=None):
         self.length, self.D = length, episodes[0].shape[1]
@@ -216,7 +247,8 @@ class Windows:
         self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
 
     def sample(self, batch_size, rng):
-        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal reaching)."""
+        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal
+        reaching)."""
         bins = np.zeros((batch_size, self.length, self.D), np.int64)
         mask = np.zeros((batch_size, self.length, self.D), np.float32)
         goals = []
@@ -230,7 +262,7 @@ class Windows:
         return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
 
 
-# ------------------------------------------------- the GPT ----------------------------------------------------
+# ------------------------------------------------- the GPT ----------------------------------------
 class SelfAttention(nn.Module):
     def __init__(self, n_embd, n_head, dropout):
         super().__init__()
@@ -238,7 +270,8 @@ class SelfAttention(nn.Module):
         self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
 
     def forward(self, x, allowed, past=None):
-        """x (B, L, C); allowed (L, S) bool, S = past keys + L; past: (k, v) each (B, nh, S - L, hs)."""
+        """x (B, L, C); allowed (L, S) bool, S = past keys + L; past: (k, v) each (B, nh, S - L,
+        hs)."""
         B, L, C = x.shape
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
         if past is not None:
@@ -264,9 +297,10 @@ class Block(nn.Module):
 class GPT(nn.Module):
     """Tokens of D-dimensional transitions in, for each position the bins of the *next* token out.
 
-    `forward(bins, start, cache)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory positions
-    start .. start+L-1, plus an optional cache of earlier keys and values, and returns logits (B, L, n_bins) and the
-    new cache. The cache may begin with a goal prefix (`encode_goal`) that every token attends to."""
+    `forward(bins, start, cache)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory
+    positions start .. start+L-1, plus an optional cache of earlier keys and values, and returns
+    logits (B, L, n_bins) and the new cache. The cache may begin with a goal prefix (`encode_goal`)
+    that every token attends to."""
 
     def __init__(self, D, n_bins, block_size, n_layer, n_head, n_embd, dropout, goal_dim=0):
         super().__init__()
@@ -290,7 +324,8 @@ class GPT(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def _run(self, x, key_pos, query_pos, cache):
-        """x (B, L, C) at query_pos; key_pos (S,) the positions of all keys (-1: goal prefix, always visible)."""
+        """x (B, L, C) at query_pos; key_pos (S,) the positions of all keys (-1: goal prefix, always
+        visible)."""
         D = self.D
         visible = (key_pos < 0) | (key_pos % D != D - 1)  # the reference hides every value token as a key
         allowed = visible[None, :] & ((key_pos[None, :] <= query_pos[:, None]) | (key_pos[None, :] < 0))
@@ -330,13 +365,15 @@ def reorder_cache(cache, index):
 def tt_loss(logits, targets, mask, weights):
     """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i.
 
-    logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L) is 0 on padding; weights (L,)."""
+    logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L) is 0 on padding; weights
+    (L,)."""
     ce = F.cross_entropy(logits.transpose(1, 2), targets, reduction="none")  # (B, L)
     return (ce * weights * mask).sum() / mask.sum().clamp(min=1)
 
 
 def filter_cdf(logits, threshold):
-    """Inverse top-p: drop the least likely bins that together hold less than `threshold` of the probability."""
+    """Inverse top-p: drop the least likely bins that together hold less than `threshold` of the
+    probability."""
     probs = logits.softmax(-1)
     sorted_probs, _ = probs.sort(-1)  # ascending
     below = sorted_probs.cumsum(-1) < threshold
@@ -348,9 +385,9 @@ def filter_cdf(logits, threshold):
 def beam_search(step, logits, cache, n_tokens, beam_width):
     """Likelihood beam search: the `beam_width` most likely continuations of `n_tokens` tokens.
 
-    `step(tokens (B,), cache) -> (logits (B, n_bins), cache)` feeds one token per beam; `logits` (1, n_bins) is the
-    prediction for the first new token and `cache` holds the prefix for one beam. Returns tokens (beams, n_tokens)
-    sorted by log-likelihood, and those log-likelihoods."""
+    `step(tokens (B,), cache) -> (logits (B, n_bins), cache)` feeds one token per beam; `logits` (1,
+    n_bins) is the prediction for the first new token and `cache` holds the prefix for one beam.
+    Returns tokens (beams, n_tokens) sorted by log-likelihood, and those log-likelihoods."""
     logp_sum = torch.zeros(1, device=logits.device)
     seqs = torch.zeros(1, 0, dtype=torch.long, device=logits.device)
     for i in range(n_tokens):
@@ -377,7 +414,8 @@ class Planner:
         return logits[:, -1], cache
 
     def prefix(self, context, obs, goal=None):
-        """Run the real context (earlier transitions as bins) and the current state; returns (logits, cache)."""
+        """Run the real context (earlier transitions as bins) and the current state; returns
+        (logits, cache)."""
         bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
         x = torch.as_tensor(bins, device=self.device)[None]
         cache = None if goal is None else self.model.encode_goal(
@@ -386,7 +424,8 @@ class Planner:
         return logits[:, -1], cache
 
     def context_entry(self, obs, action, reward):
-        """The bins of a real transition for the context (its value token is a placeholder the model never sees)."""
+        """The bins of a real transition for the context (its value token is a placeholder the model
+        never sees)."""
         rv = self.disc.encode(np.array([reward]), dims=[self.D - 2])
         return np.concatenate([self.disc.encode(obs, dims=range(self.obs_dim)),
                                self.disc.encode(np.asarray(action, np.float64).reshape(-1),
@@ -395,8 +434,9 @@ class Planner:
 
     @torch.no_grad()
     def imitate(self, context, obs, goal=None):
-        """Imitation / goal reaching: the most likely action tokens after the prefix (`--decode beam`), or
-        action tokens sampled one by one after the inverse top-p cut (`--decode sample`)."""
+        """Imitation / goal reaching: the most likely action tokens after the prefix (`--decode
+        beam`), or action tokens sampled one by one after the inverse top-p cut (`--decode
+        sample`)."""
         logits, cache = self.prefix(context, obs, goal)
         if self.args.decode == "beam":
             seqs, _ = beam_search(self.step, logits, cache, self.act_dim, self.args.beam_width)
@@ -410,7 +450,8 @@ class Planner:
 
     @torch.no_grad()
     def plan(self, context, obs):
-        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best beam."""
+        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best
+        beam."""
         a = self.args
         logits, cache = self.prefix(context, obs)
         W = a.beam_width
@@ -432,7 +473,7 @@ class Planner:
                 expected.append(probs @ centers[d])
                 logits, cache = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
-            score = (rewards * discounts).sum(-1)  # sum_{k<=t} gamma^k r_k + gamma^(t+1) V_{t+1}
+            score = (rewards * discounts).sum(-1)  # sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t
             keep = score.topk(W).indices
             logits, cache, rewards, actions = logits[keep], reorder_cache(cache, keep), rewards[keep], actions[keep]
             if t < a.horizon - 1:
@@ -442,7 +483,7 @@ class Planner:
         return actions[best, :self.act_dim].cpu().numpy()
 
 
-# ------------------------------------------------- data, training, evaluation ---------------------------------
+# ------------------------------------------------- data, training, evaluation ---------------------
 def load_data(args):
     """The D4RL dictionary for --dataset, and the env id to evaluate in."""
     if args.dataset == "car_following":
@@ -457,7 +498,8 @@ def load_data(args):
 
 
 def make_optimizer(model, args):
-    """AdamW with weight decay on matrices only (linear weights and the output heads), as in minGPT."""
+    """AdamW with weight decay on matrices only (linear weights and the output heads), as in
+    minGPT."""
     decay = [p for n, p in model.named_parameters() if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
     decay.append(model.head)
     rest = [p for p in model.parameters() if all(p is not q for q in decay)]
@@ -488,8 +530,9 @@ def to_env_action(bins, disc, dims, space):
 
 
 def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
-    """Returns per-episode returns and successes, and the number of env steps. CarFollowing-v0 follows the
-    planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are seeded 10_000 + i."""
+    """Returns per-episode returns and successes, and the number of env steps. CarFollowing-v0
+    follows the planners' protocol (episode i seeded with i, the lead stops iff i is even); other
+    envs are seeded 10_000 + i."""
     env = envs.make_env(env_id)
     space, dims = env.action_space, list(range(obs_dim, obs_dim + planner.act_dim))
     returns, successes, n_steps = [], [], 0

@@ -1,56 +1,57 @@
-"""TransDreamer: Dreamer whose world model is a Transformer State Space Model (TSSM) instead of an RNN.
+"""TransDreamer: Dreamer with a Transformer State Space Model (TSSM) as its world model.
 
-Paper: "TransDreamer: Reinforcement Learning with Transformer World Models", Chang Chen, Yi-Fu Wu, Jaesik Yoon,
-Sungjin Ahn, 2022, arXiv:2202.09481. Behaviour learning follows DreamerV2 ("Mastering Atari with Discrete World
-Models", Hafner et al. 2021, arXiv:2010.02193). Reference implementation checked against: changchencc/TransDreamer
-(`model/modules_transformer.py`, `model/dreamer.py`, `configs/`).
+Paper: "TransDreamer: Reinforcement Learning with Transformer World Models", Chang Chen, Yi-Fu Wu,
+Jaesik Yoon, Sungjin Ahn, 2022, arXiv:2202.09481. Behaviour learning follows DreamerV2 ("Mastering
+Atari with Discrete World Models", Hafner et al. 2021, arXiv:2010.02193). Reference code checked
+against: changchencc/TransDreamer (`model/modules_transformer.py`, `model/transdreamer.py`,
+`configs.py`, `config_files/configs_atari.py`). Docs, results and the measurements behind the
+defaults: docs/transdreamer.md.
 
 Implementation details:
- 1. Replay as in dreamer.py: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps.
- 2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)) alone: no recurrent state enters it, so all T posteriors
-    of a window are computed at once. z is `stoch` categorical variables of `classes` classes, straight-through.
- 3. TSSM: token_t = ELU(Linear([z_t, a_t])) (the posterior sample at t with the action taken at t); a causal
-    pre-LN transformer (nanoGPT blocks, learned positions within the window) whose output at t is the
-    deterministic state h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is masked to steps <= t of
-    the same episode; at an episode start h_t = 0 (and the prior is that of h = 0), as the RSSM resets.
-    Training computes all T steps in parallel.
- 4. Heads on the features [h_t, z_t]: decoder (unit-variance Gaussian), reward (unit-variance Gaussian),
-    continuation (Bernoulli logits).
- 5. Loss: the TSSM negative ELBO, sum_t [eta_x NLL(x_t) + eta_r NLL(r_t) + eta_c NLL(c_t)] + kl_scale *
-    balanced KL(q(z_t | x_t) || p(z_t | h_t)) with balance 0.8 and free nats, averaged over the window;
-    defaults as the reference (KL scale 0.1, no free nats); the InvertedPendulum benchmarks use 1.0 and 1 nat.
- 6. Imagination (world model frozen): K start states (b, t) drawn at random from the batch, t <= T - 1 - H so
-    that every imagined position is one the transformer was trained on; the real tokens before t (same episode)
-    are the context. Each imagined step appends one token [z, a] (prior sample, actor action) and reads h from
-    the output; a key-value cache makes each step cost one token (`cache=False` recomputes the whole sequence
-    every step, as the reference does; with the same weights both give the same states). The context's h and
-    keys and values are recomputed (no gradient) after the world model's step, so that history and imagined
-    tokens come from the same weights, as in the reference.
- 7. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head, cumulative-discount weights,
-    REINFORCE (discrete) or dynamics backprop with a tanh-Gaussian (continuous), entropy bonus, slow critic;
-    DreamerV3's 1% unimix for discrete policies and, as flags, its return normalisation (`--return-norm`) and a
-    symlog critic (`--symlog-critic`: regress symlog(R_t), read values as symexp).
- 8. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's output over them
-    (recomputed each step, positions 0..); z_t is sampled from the posterior as in training; actions are sampled
-    in training and the mode is used in evaluation.
+ 1. Replay as in dreamer.py: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T
+    steps.
+ 2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)): no recurrent state enters it, so all T
+    posteriors of a window are computed at once; z is `stoch` categoricals of `classes` classes,
+    straight-through.
+ 3. TSSM: token_t = ELU(Linear([z_t, a_t])); a causal pre-LN transformer (nanoGPT blocks, learned
+    positions) whose output at t is h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is
+    masked to steps <= t of the same episode; at an episode start h_t = 0, as the RSSM resets. All T
+    steps train in parallel.
+ 4. Heads on the features [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation
+    (Bernoulli).
+ 5. Loss: the TSSM negative ELBO, recon + eta_r reward + eta_c continuation NLL + kl_scale *
+    balanced KL(q(z_t | x_t) || p(z_t | h_t)), balance 0.8, averaged over the window; KL scale 0.1,
+    no free nats (the reference's).
+ 6. After the world model's step, h and the keys and values of the window are recomputed without
+    gradient, so that history and imagined tokens come from the same weights (the reference re-runs
+    its transformer too).
+ 7. Imagination (world model frozen): K start states (b, t) drawn from the batch with t <= T - 1 -
+    H; the real tokens before t (same episode) are the context. Each imagined step appends one token
+    [z, a] (prior sample, actor action) to a key-value cache and reads h from the output;
+    `cache=False` recomputes the whole sequence every step, as the reference does.
+ 8. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head,
+    cumulative-discount weights, REINFORCE (discrete) or dynamics backprop (continuous), entropy
+    bonus, 1% unimix, slow critic; `--return-norm` and `--symlog-critic` as there.
+ 9. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's
+    output over them; z_t is sampled from the posterior; actions are sampled in training and the
+    mode is used in evaluation.
 
-Deviations from the paper and the reference code (all for a 2-core CPU):
- - Pixels are scaled to [0, 1] (the reference: [-0.5, 0.5]) and the encoder's convs have no bias, with a
-   LayerNorm on its output: on HiddenOrderBalls' black 16x16 frames with 2x2-pixel sprites the reference
-   encoder maps every frame to nearly the same embedding (the posterior logits barely vary between frames), the
-   straight-through samples carry no information and the model predicts the mean frame for thousands
-   of updates; this way an empty frame encodes to 0 and the sprites' features are normalised up.
- - Small networks (2 blocks of 128-d, 4 heads, 16 x 16 latents, CNN depth 16 on 16x16 images, windows 16 x 32)
-   instead of 6 blocks of 600-d, 32 x 32 latents, 64x64 images and 50 x 50 windows.
- - h is the last block's output (the reference concatenates every block's output); learned positions instead of
-   sinusoidal ones; loss terms averaged over time (the reference sums them and divides by 15).
- - Starts are K random (b, t) pairs each with its own history (the reference shares one random t across the
-   batch); a key-value cache instead of recomputing the window at every imagined step.
- - Entropy bonus 3e-2 by default (DreamerV2: 1e-3 for Atari; the InvertedPendulum benchmarks pass 3e-3) and
-   DreamerV3's unimix, as in dreamer.py (its docstring gives the measurements behind both).
- - The image decoder is dreamer.py's (a linear layer onto a half-resolution grid, one transposed conv, one conv).
- - `--reward-windows p` (a share p of each batch's windows drawn around a nonzero reward; the paper: uniform) and
-   `--view egocentric` (HiddenOrderBalls' 7x7 agent-centred view, the paper's partial view), as in dreamer.py.
+Deviations from the paper and the reference code:
+ - `--reward-windows 0.5` and HiddenOrderBalls' `--view egocentric` (7x7 cells centred on the agent,
+   fixed orientation), as in dreamer.py.
+ - dreamer.py's encoder (pixels in [0, 1], bias-free convs, LayerNorm) and decoder.
+ - Small sizes (2 blocks of 128-d, 4 heads, 16 x 16 latents, windows 16 x 32) instead of 6 blocks of
+   600-d, 32 x 32 latents, 64x64 frames and 50 x 50 windows, for a 2-core CPU.
+ - h is the last block's output (the reference concatenates every block's); learned positions
+   instead of sinusoidal ones; loss terms averaged over time (the reference sums them and divides by
+   15).
+ - Every loss trains on every step of the window, step 0 (h = 0) included (the reference: steps 1 ..
+   T-1).
+ - K random starts (b, t) each with its own history and t <= T - 1 - H, imagined 15 steps (the
+   reference: one random t shared by the batch, imagined to the window's end, 37-49 steps); a
+   key-value cache instead of recomputing the window at every imagined step.
+ - Entropy bonus 3e-2 (DreamerV2: 1e-3 for Atari) and DreamerV3's unimix, as in dreamer.py.
+ - Return indexing as in dreamer.py (DreamerV3's), AdamW's weight decay as in dreamer.py.
 """
 
 import argparse
@@ -167,7 +168,7 @@ def validate(args):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
 
 
-# ------------------------------------------------- networks ---------------------------------------------------
+# ------------------------------------------------- networks ---------------------------------------
 def mlp(inp, hidden, out, layers=2):
     mods, d = [], inp
     for _ in range(layers):
@@ -204,8 +205,8 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv
-    (in [0, 1] units); vectors: an MLP."""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed
+    conv up, one conv (in [0, 1] units); vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -238,7 +239,8 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
     def forward(self, x, allowed, past=None):
-        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S - L, hs)."""
+        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S
+        - L, hs)."""
         B, L, d = x.shape
         q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
                    for t in self.qkv(self.ln_1(x)).split(d, 2))
@@ -270,7 +272,8 @@ class TSSM(nn.Module):
         return z.flatten(-2)
 
     def transformer(self, tokens, pos, allowed, cache=None):
-        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L, d), cache."""
+        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L,
+        d), cache."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
             x, present = block(x, allowed, None if cache is None else cache[i])
@@ -286,7 +289,8 @@ class TSSM(nn.Module):
         return {**states, "z": z, "post": post, "prior": self.prior_net(states["h"])}
 
     def context(self, z, prev_action, is_first):
-        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its tokens."""
+        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its
+        tokens."""
         B, T = z.shape[:2]
         tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t] for t < T - 1
         pos = torch.arange(T - 1, device=z.device).expand(B, -1)
@@ -296,7 +300,8 @@ class TSSM(nn.Module):
 
 
 def episode_mask(is_first):
-    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one episode."""
+    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one
+    episode."""
     episode = is_first.cumsum(1)  # episode index of each step inside the window
     L = is_first.shape[1]
     causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()
@@ -317,7 +322,7 @@ class Actor(nn.Module):
             probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
             return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
-        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # DreamerV1: init std ~ 1
+        mean, std = 5 * torch.tanh(mean / 5), F.softplus(std + 0.5413) + 1e-4  # std ~ 1 at init
         return td.Independent(td.TransformedDistribution(td.Normal(mean, std), td.TanhTransform(cache_size=1)), 1)
 
     def mode(self, feat):
@@ -338,9 +343,10 @@ class WorldModel(nn.Module):
         self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
 
 
-# ------------------------------------------------- the maths --------------------------------------------------
+# ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p -
+    sg(p)."""
     probs = torch.softmax(logits, -1)
     u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
@@ -348,13 +354,15 @@ def straight_through_sample(logits):
 
 
 def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
-    """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and p(z_t | h_t)):
+    """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and
+    p(z_t | h_t)):
 
-        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
+        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)),
+        free)
 
-    `post` and `prior` are logits (..., stoch * classes). Both terms have the value of KL(q || p); the prior
-    receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats the mean is clamped and
-    passes no gradient. Returns (loss, mean KL value)."""
+    `post` and `prior` are logits (..., stoch * classes). Both terms have the value of KL(q || p);
+    the prior receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats
+    the mean is clamped and passes no gradient. Returns (loss, mean KL value)."""
     def kl(q, p):
         dist = lambda x: td.Independent(td.OneHotCategorical(logits=x.reshape(*x.shape[:-1], -1, classes)), 1)
         return td.kl_divergence(dist(q), dist(p)).mean()
@@ -365,7 +373,8 @@ def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
 
 
 def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they
+    are."""
     return torch.sign(x) * torch.log1p(x.abs())
 
 
@@ -375,10 +384,14 @@ def symexp(x):
 
 
 def lambda_return(rewards, values, discounts, lambda_):
-    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
+    """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
+    R_{t+1}), R_H = v_H.
 
-    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0 .. s_H.
-    Returns (H, ...)."""
+    Indexing as DreamerV3: r_t and d_t are predicted at s_{t+1}, so R_t pairs with pi(s_t)
+    (DreamerV2's code shifts instead: reward[:-1], disc[:-1], target[1:]).
+
+    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
+    .. s_H. Returns (H, ...)."""
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
     returns, R = [], values[-1]
     for t in reversed(range(rewards.shape[0])):
@@ -389,7 +402,8 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through
+    it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -400,7 +414,7 @@ def frozen(module):
             p.requires_grad_(True)
 
 
-# ------------------------------------------------- the agent --------------------------------------------------
+# ------------------------------------------------- the agent --------------------------------------
 class TransDreamer(nn.Module):
     """World model (TSSM) + actor + critic (+ slow target critic), with one optimizer each."""
 
@@ -424,7 +438,8 @@ class TransDreamer(nn.Module):
         self.opts[name].step()
 
     def world_model_loss(self, batch):
-        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics, states)."""
+        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics,
+        states)."""
         a, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
@@ -442,8 +457,9 @@ class TransDreamer(nn.Module):
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
-        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and its
-        keys and values in `states` (the first C = T - 1 - H tokens: all a start can see)."""
+        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real
+        history and its keys and values in `states` (the first C = T - 1 - H tokens: all a start can
+        see)."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -454,14 +470,16 @@ class TransDreamer(nn.Module):
                 "kv": [(k[b, :, :C].detach(), v[b, :, :C].detach()) for k, v in states["kv"]]}
 
     def imagine(self, start, cache=True):
-        """Roll the TSSM forward `horizon` steps from the starts with actor actions, one token per step.
+        """Roll the TSSM forward `horizon` steps from the starts with actor actions, one token per
+        step.
 
-        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s + 1]). Step i
-        appends [z, a] at position t + i and reads h_{t+i+1} from its output. With `cache` the keys and values of
-        the context (from `start`) and of earlier imagined tokens are kept; without it the whole sequence is
-        recomputed every step (the reference's way); both give the same states if `start` was computed with the
-        current weights, as update() does.
-        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
+        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s +
+        1]). Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. With
+        `cache` the keys and values of the context (from `start`) and of earlier imagined tokens are
+        kept; without it the whole sequence is recomputed every step (the reference's way); both
+        give the same states if `start` was computed with the current weights, as update() does.
+        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K,
+        ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
         K, C = start["z_hist"].shape[:2]
         dev = start["z"].device
@@ -498,7 +516,8 @@ class TransDreamer(nn.Module):
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
+        """Actor and critic losses from imagined trajectories; world-model parameters get no
+        gradient."""
         a = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(start)
@@ -521,20 +540,23 @@ class TransDreamer(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near
-        1 then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300
+        among returns near 1 then costs the regression ln(301) ~ 5.7, not 300), the output itself
+        otherwise."""
         out = critic(feat).squeeze(-1)
         return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
-        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S).
+        Dividing the actor's returns by it keeps the entropy bonus comparable across reward scales,
+        and small returns are not blown up."""
         low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
         self.return_scale.mul_(0.99).add_(0.01 * (high - low))
         return self.return_scale.clamp(min=1.0)
 
     def update(self, batch, rng):
-        """One training step: world model on the batch, then actor and critic from K imagined starts."""
+        """One training step: world model on the batch, then actor and critic from K imagined
+        starts."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
         with torch.no_grad():  # the context as the updated transformer sees it (the reference re-runs it too)
@@ -554,8 +576,9 @@ class TransDreamer(nn.Module):
 
     @torch.no_grad()
     def act(self, obs, history, explore):
-        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t
-        (1, A) and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
+        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens;
+        choose a_t (1, A) and return it with the history extended by [z_t, a_t] (the last T - 1
+        kept)."""
         tssm = self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training (also in evaluation)
         h = self.history_state(history)
@@ -564,7 +587,8 @@ class TransDreamer(nn.Module):
         return action, torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)[:, -(self.args.seq_len - 1):]
 
     def history_state(self, history):
-        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n = 0."""
+        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n =
+        0."""
         n = history.shape[1]
         if n == 0:
             return torch.zeros(1, self.args.deter, device=history.device)
@@ -573,9 +597,10 @@ class TransDreamer(nn.Module):
         return self.wm.tssm.transformer(self.wm.tssm.token(history), pos, causal)[0][:, -1]
 
 
-# ------------------------------------------------- data -------------------------------------------------------
+# ------------------------------------------------- data -------------------------------------------
 class Replay:
-    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows sampled uniformly."""
+    """Every env step as one row (x_t, a_{t-1}, r_t, c_t, is_first_t), in order; windows drawn
+    uniformly, or a share of them around a row with a nonzero reward."""
 
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
@@ -592,8 +617,9 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
-        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero
+        reward at a uniformly random position (a deviation for sparse rewards: the uniform draw
+        rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
@@ -637,7 +663,8 @@ def env_kwargs(args):
 
 
 def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success'] when the env reports it)."""
+    """Mode actions; returns mean return and success rate (info['success'] when the env reports
+    it)."""
     returns, successes = [], []
     for i in range(episodes):
         obs, info = env.reset(seed=seed + i)
@@ -653,9 +680,10 @@ def evaluate(agent, env, episodes, device, seed):
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
-    same episode); encode the first `context` frames (posterior), then predict the rest open loop (prior modes fed
-    back as tokens, the episode's real actions). Returns real and predicted observations."""
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models
+    can be shown the same episode); encode the first `context` frames (posterior), then predict the
+    rest open loop (prior modes fed back as tokens, the episode's real actions). Returns real and
+    predicted observations."""
     obs, _ = env.reset(seed=seed)
     obs = as_obs(obs)
     frames, actions, state = [obs], [], agent.initial_state(device)
@@ -718,7 +746,7 @@ def save_open_loop_figure(real, pred, path, context=5, title=""):
     plt.close(fig)
 
 
-# ------------------------------------------------- logging and checkpoints ------------------------------------
+# ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
               "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
               "actor_entropy", "imag_return"]
@@ -746,7 +774,7 @@ def load_checkpoint(path, agent, replay, rng):
     return state["counters"]
 
 
-# ------------------------------------------------- main -------------------------------------------------------
+# ------------------------------------------------- main -------------------------------------------
 def main(args):
     validate(args)
     if args.threads:

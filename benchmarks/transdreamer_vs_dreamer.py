@@ -1,19 +1,23 @@
 """TransDreamer against Dreamer at the same environment-step budget: the paper's memory question at laptop scale.
 
     python benchmarks/transdreamer_vs_dreamer.py run ALGO TASK [flags]   # ALGO: transdreamer | dreamer
-    python benchmarks/transdreamer_vs_dreamer.py plot TASK [TAG]        # saved runs of TASK (with TAG) in one figure
+    python benchmarks/transdreamer_vs_dreamer.py plot TASK [TAG]        # every saved run of TASK in one figure
+    python benchmarks/transdreamer_vs_dreamer.py references             # random policy and experts, 2-4 balls
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
-TASK: balls3 / balls2 (HiddenOrderBalls-v0 with 3 or 2 balls, 50 evaluation episodes) or pendulum
-(InvertedPendulum-v5). Each run writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and copies its metrics to
-docs/compare_{task}_{algo}_seed{seed}.csv at the end (and the open-loop prediction figure beside it); `plot` draws
-success (or return) against steps and minutes for every saved run, with a random policy's level (500 episodes) as a
-dotted line, and prints the final table. Extra flags go to the algorithm's script (e.g. --seed 1 --total-steps
-20000 --threads 1), except `--tag NAME`, which names the run's folder and CSV {algo}_{NAME}_seed{seed} so that two
-settings of one seed do not collide. `frames` loads both runs' final checkpoints, walks one HiddenOrderBalls
-episode with a scripted policy (the wrong ball first, then the hidden order) and draws the real frames over each
-model's open-loop prediction (5 frames observed, the rest imagined from the same actions):
-docs/compare_{task}_frames.png.
+TASK: balls2 / balls3 (HiddenOrderBalls-v0 with 2 or 3 balls, 50 evaluation episodes every 5k steps) or pendulum
+(InvertedPendulum-v5 with the reference's DMC KL setting). Both scripts run at their shared defaults, so a run of
+each is the same experiment. `run` writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and, at the end, copies
+its metrics to docs/{algo}/{task name}_seed{seed}.csv (task names hidden_order_2balls, hidden_order_3balls,
+pendulum) with the open-loop prediction figure beside it. Extra flags go to the algorithm's script (e.g. --seed 1
+--total-steps 60000 --threads 1), except `--tag NAME`, which adds _NAME to the run's folder and files so that two
+settings of one seed do not collide. `plot` draws evaluation return (and success) against steps for every saved
+seed of both agents, thin, with their mean thick and the reference policies as horizontal lines, into
+docs/transdreamer/{task name}.png, and prints mean +- std over seeds of the final evaluation and of the area
+under the return curve. `references` prints the reference table of docs/envs.md (500 episodes each). `frames`
+loads both runs' final checkpoints, walks one episode with a scripted policy (the wrong ball first, then the
+hidden order) and draws the real frames over each model's open-loop prediction: docs/transdreamer/{task
+name}_frames.png.
 """
 
 import csv
@@ -205,7 +209,7 @@ def frames(task, seed=0):
         axes[i, 0].set_ylabel(label, fontsize=7)
     fig.suptitle(f"{task}, seed {seed}: frames 0-4 observed, the rest imagined from the real actions", fontsize=8)
     fig.tight_layout()
-    out = os.path.join(DOCS, f"compare_{task}_frames.png")
+    out = os.path.join(DOCS, "transdreamer", f"{TASK_NAMES[task]}_frames.png")
     fig.savefig(out, dpi=120)
     print(f"wrote {out}: {len(plan)} scripted steps")
 

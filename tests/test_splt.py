@@ -206,7 +206,8 @@ def test_main_reads_a_d4rl_file(tmp_path):
                                        (["--aggregate", "median"], "--aggregate"),
                                        (["--context", "8"], "--context"), (["--n-world", "6", "--n-policy", "6"],
                                                                            "--n-world"),
-                                       (["--train-steps", "-5"], "--train-steps")])
+                                       (["--train-steps", "-5"], "--train-steps"),
+                                       (["--env-id", "Hopper-v5"], "--env-id")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         splt.parse_args(argv)

@@ -181,7 +181,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
                                        (["--strategy", "log"], "--strategy"),
                                        (["--decode", "greedy"], "--decode"), (["--task", "goal"], "--task"),
-                                       (["--n-embd", "30", "--n-head", "4"], "--n-embd")])
+                                       (["--n-embd", "30", "--n-head", "4"], "--n-embd"),
+                                       (["--dataset", "four_rooms", "--env-id", "CarFollowing-v0"], "--env-id")])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         tt.parse_args(argv)
