@@ -172,8 +172,29 @@ def validate(args):
     if args.env_id not in gym.registry:
         raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
                          f"InvertedPendulum-v5 or Pendulum-v1")
+    if args.env_id == "HiddenOrderBalls-v0" and not 1 <= args.num_balls <= len(envs.BALL_COLOURS):
+        raise ValueError(f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
+             "checkpoint_every", "save_figures")  # settings a resumed run may change
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 
 # ------------------------------------------------- networks ---------------------------------------

@@ -131,8 +131,32 @@ def validate(args):
     if args.dataset == "car_following" and args.env_id not in ("", "CarFollowing-v0"):
         raise ValueError(f"--env-id: the built-in dataset car_following is evaluated in CarFollowing-v0, its own "
                          f"env; --env-id {args.env_id} is for --dataset PATH.npz or minari:ID")
+    if os.path.isfile(args.dataset):
+        try:
+            envs.load_dataset(args.dataset)
+        except ValueError as e:  # the file's own problem, named by load_dataset
+            raise ValueError(f"--dataset: {e}") from None
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
+             "checkpoint_every")  # settings a resumed run may change
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 
 # ------------------------------------------------- latent maths -----------------------------------

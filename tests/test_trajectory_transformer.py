@@ -1,5 +1,6 @@
 """trajectory_transformer.py: discretization, tokens, loss and beam search by hand; cache equals recompute."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -187,3 +188,22 @@ def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         tt.parse_args(argv)
     assert flag in capsys.readouterr().err
+
+
+def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
+    args = _tiny_args(tmp_path)
+    good = tmp_path / "checkpoint.pt"
+    torch.save({"args": dataclasses.asdict(args)}, good)  # what check_resume reads of a checkpoint
+    tt.validate(dataclasses.replace(args, resume=str(good), train_steps=80))  # a longer run may resume it
+    with pytest.raises(ValueError, match=r"^--resume: .* other settings: --n-bins 16 \(now 32\)$"):
+        tt.validate(dataclasses.replace(args, resume=str(good), n_bins=32))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    malformed = tmp_path / "bad.npz"
+    np.savez(malformed, observations=np.zeros((3, 2)))
+    for argv, flag in [(["--resume", str(corrupt)], "--resume"), (["--dataset", str(malformed)], "--dataset")]:
+        with pytest.raises(SystemExit) as exit_info:
+            tt.parse_args(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code != 0 and flag in err.splitlines()[-1]
+        assert "Traceback" not in err and "weights_only" not in err  # never torch's unsafe advice

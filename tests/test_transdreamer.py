@@ -1,6 +1,7 @@
 """transdreamer.py: TSSM causality, myopic posterior, cache == recompute; lambda-returns and KL by hand; smoke."""
 
 import csv
+import dataclasses
 import math
 import os
 
@@ -425,3 +426,78 @@ def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         td.parse_args(argv)
     assert flag in capsys.readouterr().err
+
+
+def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
+    args = _tiny_main_args(tmp_path)
+    good = tmp_path / "checkpoint.pt"
+    torch.save({"args": dataclasses.asdict(args)}, good)  # what check_resume reads of a checkpoint
+    td.validate(dataclasses.replace(args, resume=str(good), total_steps=480))  # a longer run may resume it
+    with pytest.raises(ValueError, match=r"^--resume: .* other settings: --n-layer 2 \(now 3\)$"):
+        td.validate(dataclasses.replace(args, resume=str(good), n_layer=3))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    
+    for argv, flag in [(["--resume", str(corrupt)], "--resume"), (["--num-balls", "9"], "--num-balls")]:
+        with pytest.raises(SystemExit) as exit_info:
+            td.parse_args(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code != 0 and flag in err.splitlines()[-1]
+        assert "Traceback" not in err and "weights_only" not in err  # never torch's unsafe advice
+
+
+class _Scaled(torch.nn.Module):
+    """f -> weight * f: a stand-in head with a known output."""
+
+    def __init__(self, weight):
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.tensor(float(weight)))
+
+    def forward(self, f):
+        return self.weight * f
+
+
+def _hand_agent(discrete):
+    """An agent whose imagination and heads are replaced by known functions: H = 2, one start, features s = [1, 2,
+    3]; reward r_t = s_{t+1}; continuation logit 0 (sigmoid 1/2, so d_t = 1/2 with gamma 1); target critic
+    v(s) = 2 s; log-probabilities [-0.5, -1.0], entropies [1.2, 0.8]; lambda 1/2, entropy bonus 0.1."""
+    agent = _agent_and_batch(steps=50)[0]
+    agent.discrete = discrete
+    agent.args.gamma, agent.args.lambda_, agent.args.actor_entropy = 1.0, 0.5, 0.1
+    agent.args.return_norm = agent.args.symlog_critic = False
+    feats = torch.tensor([[[1.0]], [[2.0]], [[3.0]]], requires_grad=True)  # (H + 1, N, F)
+    logp = torch.tensor([[-0.5], [-1.0]], requires_grad=True)
+    ent = torch.tensor([[1.2], [0.8]], requires_grad=True)
+    agent.imagine = lambda *start: (feats, None, logp, ent)
+    agent.wm.reward, agent.wm.cont = _Scaled(1.0), _Scaled(0.0)
+    agent.target_critic, agent.critic = _Scaled(2.0).requires_grad_(False), _Scaled(1.0)
+    return agent, feats, logp, ent
+
+
+def test_actor_loss_reinforce_with_target_critic_baseline_and_entropy_by_hand():
+    # v = [2, 4, 6]; R_1 = r_1 + d_1 ((1 - l) v_2 + l R_2) = 3 + 0.5 (3 + 3) = 6, R_2 = v_2;
+    # R_0 = 2 + 0.5 (0.5 * 4 + 0.5 * 6) = 4.5; weights [1, d_0] = [1, 0.5]; advantages R - v = [2.5, 2];
+    # loss = -mean_t w_t (logp_t A_t + 0.1 H_t) = -(1 (-1.25 + 0.12) + 0.5 (-2 + 0.08)) / 2 = 1.045
+    agent, feats, logp, ent = _hand_agent(discrete=True)
+    actor_loss, critic_loss, metrics = agent.behaviour_loss({"cont": torch.ones(1)})
+    assert actor_loss.item() == pytest.approx(1.045, abs=1e-6)
+    assert metrics["imag_return"] == pytest.approx(4.5)
+    actor_loss.backward()
+    # d loss / d logp_t = -w_t A_t / 2 and d loss / d H_t = -0.1 w_t / 2; no gradient reaches the features
+    torch.testing.assert_close(logp.grad, torch.tensor([[-1.25], [-0.5]]))
+    torch.testing.assert_close(ent.grad, torch.tensor([[-0.05], [-0.025]]))
+    assert feats.grad is None or torch.count_nonzero(feats.grad) == 0
+    # the critic regresses the same returns: 0.5 * mean_t w_t (s_t - R_t)^2 = 0.5 (1 * 3.5^2 + 0.5 * 4^2) / 2
+    assert critic_loss.item() == pytest.approx(0.5 * (3.5 ** 2 + 0.5 * 16) / 2)
+
+
+def test_actor_loss_dynamics_backpropagation_by_hand():
+    # loss = -mean_t w_t (R_t + 0.1 H_t) = -(4.5 + 0.12 + 0.5 (6 + 0.08)) / 2 = -3.83; the returns carry the gradient:
+    # R_0 = s_1 + 0.5 (0.5 * 2 s_1 + 0.5 R_1) and R_1 = s_2 + 0.5 (0.5 * 2 s_2 + 0.5 * 2 s_2) = 2 s_2, so
+    # dR_0/ds_1 = 1.5, dR_0/ds_2 = 0.5, dR_1/ds_2 = 2: d loss/ds_1 = -1.5 / 2, d loss/ds_2 = -(0.5 + 0.5 * 2) / 2
+    agent, feats, logp, ent = _hand_agent(discrete=False)
+    actor_loss, _, _ = agent.behaviour_loss({"cont": torch.ones(1)})
+    assert actor_loss.item() == pytest.approx(-3.83, abs=1e-6)
+    actor_loss.backward()
+    torch.testing.assert_close(feats.grad[:, 0, 0], torch.tensor([0.0, -0.75, -0.75]))
+    assert logp.grad is None or torch.count_nonzero(logp.grad) == 0  # no REINFORCE term
