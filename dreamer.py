@@ -136,7 +136,6 @@ class Args:
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from")
     run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
-    save_figures: bool = arg(False, "write the open-loop prediction figure into the run folder at the end")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
@@ -181,7 +180,7 @@ def validate(args):
 
 
 RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
-             "checkpoint_every", "save_figures")  # settings a resumed run may change
+             "checkpoint_every")  # settings a resumed run may change
 
 
 def check_resume(args):
@@ -724,37 +723,6 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
     return real, pred
 
 
-def save_open_loop_figure(real, pred, path, context=5, title=""):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if real.ndim == 4:  # images: a row of real frames over a row of model frames
-        n = min(len(real), 15)
-        fig, axes = plt.subplots(2, n, figsize=(1.1 * n, 2.6), squeeze=False)
-        for t in range(n):
-            for row, frames in enumerate((real, pred)):
-                axes[row, t].imshow(frames[t].transpose(1, 2, 0), interpolation="nearest")
-                axes[row, t].set_xticks([])
-                axes[row, t].set_yticks([])
-            axes[0, t].set_title(f"t={t}" + (" obs" if t < context else ""), fontsize=6)
-        axes[0, 0].set_ylabel("real", fontsize=7)
-        axes[1, 0].set_ylabel("model", fontsize=7)
-    else:  # vectors: each dimension over time
-        fig, axes = plt.subplots(1, real.shape[1], figsize=(2.5 * real.shape[1], 2.2), squeeze=False)
-        for d in range(real.shape[1]):
-            axes[0, d].plot(real[:, d], "k", label="real")
-            axes[0, d].plot(pred[:, d], "r--", label="model")
-            axes[0, d].axvline(context - 0.5, color="grey", lw=0.5)
-            axes[0, d].set_title(f"obs[{d}]", fontsize=8)
-        axes[0, 0].legend(fontsize=6)
-    fig.suptitle(title or f"first {context} frames observed, the rest imagined open loop", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 # ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
               "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
@@ -872,9 +840,6 @@ def main(args):
         if step % args.checkpoint_every == 0 or step == args.total_steps:
             counters.update(step=step, updates=agent.updates, wall=wall)
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), agent, replay, counters, rng)
-    if args.save_figures:
-        real, pred = open_loop_prediction(agent, eval_env, device, seed=20_000)
-        save_open_loop_figure(real, pred, os.path.join(run_dir, "open_loop.png"))
     writer.close()
     csv_file.close()
     return dict(final, updates=agent.updates, run_dir=run_dir, **metrics)

@@ -32,7 +32,7 @@ Implementation details:
     means), latents fixed over the rollout. Score = sum_{t<h} gamma^t r_t + gamma^h V_{h-1};
     `robust_choice` takes argmax_i min_j score[i, j] (`--aggregate max|mean` for the optimistic and
     averaging alternatives); the first action is executed and the plan redone every environment
-    step.
+    step; near the episode's end the plan stops there (h = min(H, T - t), as the authors' planners).
 
 Deviations from the paper and the reference code:
  - Both decoders keep a key-value cache during planning, so every planned token costs one position
@@ -189,6 +189,20 @@ def robust_choice(returns, aggregate="min"):
     per_policy = {"min": lambda r: r.min(1).values, "max": lambda r: r.max(1).values,
                   "mean": lambda r: r.mean(1)}[aggregate](returns)
     return int(per_policy.argmax())
+
+
+def plan_score(rewards, gamma):
+    """Score of each rollout: rewards (R, h + 1) holds r_0 .. r_{h-1} and, last, the predicted
+    return-to-go V_{h-1} after r_{h-1}; returns sum_{t<h} gamma^t r_t + gamma^h V_{h-1}, (R,)."""
+    discounts = gamma ** torch.arange(rewards.shape[1], device=rewards.device, dtype=torch.float32)
+    return (rewards * discounts).sum(-1)
+
+
+def episode_length(env):
+    """Steps before truncation: the project envs' own limit, else the registered time limit."""
+    u = env.unwrapped
+    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
+    return limit or (env.spec.max_episode_steps if env.spec else None)
 
 
 def returns_to_go(rewards, gamma):
@@ -460,10 +474,10 @@ class Planner:
         self.history = []
 
     @torch.no_grad()
-    def rollout(self, obs_hist, act_hist, obs):
+    def rollout(self, obs_hist, act_hist, obs, horizon):
         """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h,
-        M), states (R, h + 1, N) of every candidate R = P * W. Each decoder keeps a key-value cache:
-        one token per call."""
+        M), states (R, h + 1, N) of every candidate R = P * W over h = `horizon` steps. Each decoder
+        keeps a key-value cache: one token per call."""
         m, a = self.model, self.args
         R = len(self.z_pi)
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
@@ -473,9 +487,9 @@ class Planner:
         start_w, pending_w = 0, prefix(m.world_dec).expand(R, -1, -1)  # the world decoder runs with a_c
         cache_w, pos = None, hp.shape[1]
         state = obs_n[-1].expand(R, -1)
-        rewards = torch.zeros(R, a.horizon + 1, device=self.device)
+        rewards = torch.zeros(R, horizon + 1, device=self.device)
         actions, states = [], [state]
-        for t in range(a.horizon):
+        for t in range(horizon):
             action = m.action_head(hp[:, -1])  # (R, M) z-scored a_t
             tok_a = m.world_dec.embed(act=action[:, None])
             hw, cache_w = m.world_dec(torch.cat([pending_w, tok_a], 1), start_w, off_w, cache_w)
@@ -486,24 +500,26 @@ class Planner:
             state = (nxt - m.obs_mean) / m.obs_std
             actions.append(action)
             states.append(state)
-            if t < a.horizon - 1:
+            if t < horizon - 1:
                 new_p = torch.cat([m.policy_dec.embed(act=action[:, None]), m.policy_dec.embed(state[:, None])], 1)
                 hp, cache_p = m.policy_dec(new_p, pos, off_pi, cache_p)
                 start_w, pending_w, pos = pos + 1, m.world_dec.embed(state[:, None]), pos + 2
-        discounts = a.gamma ** torch.arange(a.horizon + 1, device=self.device, dtype=torch.float32)
-        scores = (rewards * discounts).sum(-1).view(len(self.policy_codes), len(self.world_codes))
+        scores = plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))
         actions = torch.stack(actions, 1) * m.act_std + m.act_mean
         states = torch.stack(states, 1) * m.obs_std + m.obs_mean
         return scores, actions, states
 
     @torch.no_grad()
-    def __call__(self, obs):
+    def __call__(self, obs, steps_left=None):
+        """The action for `obs`; with `steps_left` (steps until the episode ends, this one included)
+        the plan stops at the episode's end: horizon min(H, steps_left), as the authors' planners."""
         a = self.args
+        horizon = a.horizon if steps_left is None else max(1, min(a.horizon, steps_left))
         hist = self.history[-a.context:]
         obs_t = torch.as_tensor(np.asarray(obs, np.float32).reshape(-1), device=self.device)
         obs_hist = torch.stack([h[0] for h in hist]) if hist else obs_t.new_zeros(0, self.model.obs_dim)
         act_hist = torch.stack([h[1] for h in hist]) if hist else obs_t.new_zeros(0, self.model.act_dim)
-        scores, actions, states = self.rollout(obs_hist, act_hist, obs_t)
+        scores, actions, states = self.rollout(obs_hist, act_hist, obs_t, horizon)
         i = robust_choice(scores, a.aggregate)
         self.last_scores, self.last_plan = scores, (actions, states)
         action = actions[i * len(self.world_codes), 0]  # the first action depends on the policy code only
@@ -518,11 +534,11 @@ def evaluate(planner, env_id, episodes):
     """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the
     planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
     seeded 10_000 + i."""
-    steps = [0]
+    steps, length = [0], episode_length(envs.make_env(env_id))
 
     def policy(obs):
         steps[0] += 1
-        return planner(obs)
+        return planner(obs, None if length is None else length - len(planner.history))
 
     policy.reset = planner.reset
     if env_id == "CarFollowing-v0":

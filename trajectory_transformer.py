@@ -40,7 +40,8 @@ Implementation details:
       the action tokens after an inverse top-p cut (drop the least likely bins holding 60% of the
       mass), take reward and value as expectations over their predicted bins, rank beams by
       sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The first
-      action of the best beam is executed and the plan is redone every step.
+      action of the best beam is executed and the plan is redone every step; near the episode's end
+      the plan stops there (horizon min(H, T - t), as the SPLT authors' planners).
 
 Deviations from the paper and the reference code:
  - A loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping
@@ -405,6 +406,20 @@ def filter_cdf(logits, threshold):
     return logits.masked_fill((probs <= cut) & below.any(-1, keepdim=True), -1e9)
 
 
+def plan_score(rewards, gamma):
+    """Score of each beam after planning t + 1 transitions: rewards (B, H + 1) holds r_0 .. r_t, the
+    predicted V_t after r_t, then zeros; returns sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, (B,)."""
+    discounts = gamma ** torch.arange(rewards.shape[1], device=rewards.device, dtype=torch.float32)
+    return (rewards * discounts).sum(-1)
+
+
+def episode_length(env):
+    """Steps before truncation: the project envs' own limit, else the registered time limit."""
+    u = env.unwrapped
+    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
+    return limit or (env.spec.max_episode_steps if env.spec else None)
+
+
 @torch.no_grad()
 def beam_search(step, logits, cache, n_tokens, beam_width):
     """Likelihood beam search: the `beam_width` most likely continuations of `n_tokens` tokens.
@@ -473,18 +488,18 @@ class Planner:
         return torch.cat(tokens).cpu().numpy()
 
     @torch.no_grad()
-    def plan(self, context, obs):
-        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best
-        beam."""
+    def plan(self, context, obs, horizon=None):
+        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best beam,
+        planning `horizon` transitions (default --horizon; evaluate() stops it at the episode's end)."""
         a = self.args
+        H = horizon or a.horizon
         logits, cache = self.prefix(context, obs)
         W = a.beam_width
         logits, cache = logits.expand(W, -1), reorder_cache(cache, torch.zeros(W, dtype=torch.long))
-        rewards = torch.zeros(W, a.horizon + 1, device=self.device)
-        discounts = a.gamma ** torch.arange(a.horizon + 1, device=self.device, dtype=torch.float32)
+        rewards = torch.zeros(W, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
         actions = torch.zeros(W, 0, dtype=torch.long, device=self.device)
         centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32, device=self.device)  # r, V
-        for t in range(a.horizon):
+        for t in range(H):
             index = torch.arange(len(logits), device=self.device).repeat(a.n_expand)  # expand every beam
             logits, cache, rewards, actions = logits[index], reorder_cache(cache, index), rewards[index], actions[index]
             for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
@@ -497,13 +512,12 @@ class Planner:
                 expected.append(probs @ centers[d])
                 logits, cache = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
-            score = (rewards * discounts).sum(-1)  # sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t
-            keep = score.topk(W).indices
+            keep = plan_score(rewards, a.gamma).topk(W).indices
             logits, cache, rewards, actions = logits[keep], reorder_cache(cache, keep), rewards[keep], actions[keep]
-            if t < a.horizon - 1:
+            if t < H - 1:
                 for _ in range(self.obs_dim):  # the next state, greedily
                     logits, cache = self.step(logits.argmax(-1), cache)
-        best = (rewards * discounts).sum(-1).argmax()
+        best = plan_score(rewards, a.gamma).argmax()
         return actions[best, :self.act_dim].cpu().numpy()
 
 
@@ -559,24 +573,27 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
     envs are seeded 10_000 + i."""
     env = envs.make_env(env_id)
     space, dims = env.action_space, list(range(obs_dim, obs_dim + planner.act_dim))
-    returns, successes, n_steps = [], [], 0
+    returns, successes, n_steps, length = [], [], 0, episode_length(env)
     for i in range(args.eval_episodes):
         if env_id == "CarFollowing-v0":
             obs, info = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
         else:
             obs, info = env.reset(seed=10_000 + i)
-        context, total, done = [], 0.0, False
+        context, total, done, t = [], 0.0, False, 0
         while not done:
             if goal_dims is not None:  # goal reaching: the goal leaves the state and becomes the prefix
                 state, goal = np.delete(obs, goal_dims), obs[list(goal_dims)]
                 bins = planner.imitate(context[-args.context:], state, goal)
             else:
                 state = obs
-                bins = (planner.plan if args.task == "offline_rl" else planner.imitate)(context[-args.context:], obs)
+                if args.task == "offline_rl":  # the plan stops at the episode's end, as the SPLT authors'
+                    bins = planner.plan(context[-args.context:], obs, length and min(args.horizon, length - t))
+                else:
+                    bins = planner.imitate(context[-args.context:], obs)
             action = to_env_action(bins, planner.disc, dims, space)
             obs, reward, terminated, truncated, info = env.step(action)
             context.append(planner.context_entry(state, action, reward))
-            total, done, n_steps = total + reward, terminated or truncated, n_steps + 1
+            total, done, n_steps, t = total + reward, terminated or truncated, n_steps + 1, t + 1
         returns.append(total)
         successes.append(float(info.get("success", False)))
     return returns, successes, n_steps

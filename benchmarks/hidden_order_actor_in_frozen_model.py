@@ -1,6 +1,7 @@
 """Does Dreamer's actor learn to walk to a ball inside a trained world model that is never updated?
 
-    python benchmarks/hidden_order_actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2] [--return-norm]
+    python benchmarks/hidden_order_actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2]
+        [--return-norm]
         [--symlog-critic] [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
 
 CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 with the full view (its world model and its replay; the

@@ -12,8 +12,8 @@ imagination sees: h_{t+1} from the history and the action, z ~ p(z | h), 32 samp
 reward on right against wrong balls: in the first round (order unknown: a calibrated prior predicts about
 3 / (balls left) on either), and after it by position in the order and by how many steps ago a round was last
 completed. A model that remembers the order predicts about 3 on right balls and 0 on wrong ones after the first
-round; a model without memory cannot tell them apart. Writes the table to docs/{algo}/memory_probe_{n}balls.txt
-when given --save.
+round; a model without memory cannot tell them apart. Writes the table to
+docs/{algo}/memory_probe_{n}balls_seed{k}.txt when given --save.
 """
 
 import os
@@ -102,7 +102,7 @@ def probe(algo, path, episodes=100):
             if u.rounds > rounds:
                 last_round = u.steps
             done = terminated or truncated
-    return records, u.num_balls
+    return records, u.num_balls, agent.args.seed
 
 
 def report(records, num_balls):
@@ -130,12 +130,13 @@ if __name__ == "__main__":
     if len(sys.argv) not in (3, 4) or (len(sys.argv) == 4 and sys.argv[3] != "--save"):
         sys.exit(__doc__)
     algo, path = sys.argv[1], sys.argv[2]
-    records, num_balls = probe(algo, path)
+    records, num_balls, seed = probe(algo, path)
     text = (f"Memory probe, {algo}, {path}: one prior step's predicted reward (mean of 32 samples), 100 scripted "
             f"episodes with {num_balls} balls\n\n" + report(records, num_balls))
     print(text)
     if len(sys.argv) == 4:
-        out = os.path.join(os.path.dirname(__file__), "..", "docs", algo, f"memory_probe_{num_balls}balls.txt")
+        name = f"memory_probe_{num_balls}balls_seed{seed}.txt"
+        out = os.path.join(os.path.dirname(__file__), "..", "docs", algo, name)
         with open(out, "w") as f:
             f.write(text + "\n")
         print(f"wrote {out}")

@@ -1,7 +1,7 @@
 """What a trained Dreamer / TransDreamer world model gets right on HiddenOrderBalls: reward and sprites.
 
     python benchmarks/hidden_order_world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
-    python benchmarks/hidden_order_world_model_diagnostics.py transdreamer runs/bench_transdreamer_balls2_seed0/checkpoint.pt
+    python benchmarks/hidden_order_world_model_diagnostics.py transdreamer CHECKPOINT
 
 From the checkpoint's own replay: 200 training windows that end on a step that paid +3 and 200 that end at random;
 prints the reward head's prediction at the last step of each (posterior features, as in training) and the
@@ -15,6 +15,7 @@ a round, walked back onto the start cell, anything else): on the posterior after
 step of the prior before it, which is all that imagination has (the share of 32 prior samples predicting > 1.5).
 """
 
+import dataclasses
 import os
 import sys
 
@@ -28,14 +29,18 @@ import transdreamer  # noqa: E402
 
 
 def load_agent(algo, path):
-    """A trained agent (eval mode) from a checkpoint of `dreamer.py` or `transdreamer.py` on a discrete-action env.
+    """A trained agent (eval mode) from a checkpoint of `dreamer.py` or `transdreamer.py`.
     Returns (module, agent, env, checkpoint state)."""
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
     cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
     state = torch.load(path, map_location="cpu", weights_only=True)
-    args = module.Args(**{"view": "full", **state["args"]})  # checkpoints without a view predate it: full grid
+    fields = {f.name for f in dataclasses.fields(module.Args)}  # older checkpoints may hold retired flags
+    saved = {k: v for k, v in state["args"].items() if k in fields}
+    args = module.Args(**{"view": "full", **saved})  # checkpoints without a view predate it: full grid
     env = envs.make_env(args.env_id, **module.env_kwargs(args))
-    agent = cls(env.observation_space.shape, env.action_space.n, True, args)
+    space = env.action_space
+    discrete = hasattr(space, "n")
+    agent = cls(env.observation_space.shape, space.n if discrete else space.shape[0], discrete, args)
     agent.load_state_dict(state["agent"])
     return module, agent.eval(), env, state
 

@@ -1,7 +1,8 @@
 """Does a world model learn HiddenOrderBalls' rare reward events? Trained on a fixed random-policy replay, read on
 fresh episodes.
 
-    python benchmarks/hidden_order_world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1] [-- SCRIPT FLAGS]
+    python benchmarks/hidden_order_world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1]
+        [-- SCRIPT FLAGS]
     python benchmarks/hidden_order_world_model_fit.py transdreamer -- --num-balls 2 --kl-scale 1.0
 
 Collects `--steps` environment steps with uniformly random actions (the agents' random prefill, made as long as a
@@ -89,7 +90,8 @@ def main():
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[o.algo]
     args = module.parse_args(argv[split + 1:])
     if args.env_id != "HiddenOrderBalls-v0":
-        sys.exit("hidden_order_world_model_fit.py reads HiddenOrderBalls-v0's reward events: --env-id must be HiddenOrderBalls-v0")
+        sys.exit("hidden_order_world_model_fit.py reads HiddenOrderBalls-v0's reward events: "
+                 "--env-id must be HiddenOrderBalls-v0")
     torch.manual_seed(args.seed)
     T = args.seq_len
     rng = np.random.default_rng(args.seed)

@@ -32,15 +32,15 @@ class RecomputePlanner(splt.Planner):
     """The reference's way: run both decoders over the whole sequence again for every planned token."""
 
     @torch.no_grad()
-    def rollout(self, obs_hist, act_hist, obs):
-        m, a = self.model, self.args
+    def rollout(self, obs_hist, act_hist, obs, horizon):
+        m = self.model
         R = len(self.z_pi)
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
         obs_seq, act_seq = obs_n[None].expand(R, -1, -1), act_n[None].expand(R, -1, -1)
-        rewards = torch.zeros(R, a.horizon + 1)
+        rewards = torch.zeros(R, horizon + 1)
         actions, states = [], [obs_seq[:, -1]]
-        for t in range(a.horizon):
+        for t in range(horizon):
             tokens = lambda dec: torch.cat([dec.embed(obs_seq[:, :-1], act_seq), dec.embed(obs_seq[:, -1:])], 1)
             hp, _ = m.policy_dec(tokens(m.policy_dec), 0, off_pi)
             action = m.action_head(hp[:, -1])
@@ -52,8 +52,7 @@ class RecomputePlanner(splt.Planner):
             obs_seq = torch.cat([obs_seq, ((nxt - m.obs_mean) / m.obs_std)[:, None]], 1)
             actions.append(action)
             states.append(obs_seq[:, -1])
-        discounts = a.gamma ** torch.arange(a.horizon + 1, dtype=torch.float32)
-        scores = (rewards * discounts).sum(-1).view(len(self.policy_codes), len(self.world_codes))
+        scores = splt.plan_score(rewards, self.args.gamma).view(len(self.policy_codes), len(self.world_codes))
         return scores, torch.stack(actions, 1) * m.act_std + m.act_mean, torch.stack(states, 1) * m.obs_std + m.obs_mean
 
 

@@ -53,14 +53,50 @@ def run(algo, task, extra):
         if i + 1 == len(extra):
             sys.exit("--tag needs a name")
         tag, extra = "_" + extra[i + 1], extra[:i] + extra[i + 2:]
-    args = module.parse_args(TASKS[task] + ["--save-figures"] + extra)
+    args = module.parse_args(TASKS[task] + extra)
     args.run_dir = args.run_dir or f"runs/bench_{algo}{tag}_{task}_seed{args.seed}"
     result = module.main(args)
     os.makedirs(os.path.join(DOCS, algo), exist_ok=True)
     stem = os.path.join(DOCS, algo, f"{TASK_NAMES[task]}{tag}_seed{args.seed}")
     shutil.copy(os.path.join(args.run_dir, "metrics.csv"), stem + ".csv")
-    shutil.copy(os.path.join(args.run_dir, "open_loop.png"), stem + "_open_loop.png")
+    open_loop_figure(algo, os.path.join(args.run_dir, "checkpoint.pt"), stem + "_open_loop.png")
     print(result)
+
+
+def open_loop_figure(algo, checkpoint, path, context=5, seed=20_000):
+    """Real frames over the model's open-loop prediction of one mode-action episode: `context` frames observed
+    (posterior), the rest imagined from the real actions (prior only)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from hidden_order_world_model_diagnostics import load_agent
+
+    module, agent, env, _ = load_agent(algo, checkpoint)
+    real, pred = module.open_loop_prediction(agent, env, "cpu", seed, context=context)
+    if real.ndim == 4:  # images: a row of real frames over a row of model frames
+        n = min(len(real), 15)
+        fig, axes = plt.subplots(2, n, figsize=(1.1 * n, 2.6), squeeze=False)
+        for t in range(n):
+            for row, frames in enumerate((real, pred)):
+                axes[row, t].imshow(frames[t].transpose(1, 2, 0), interpolation="nearest")
+                axes[row, t].set_xticks([])
+                axes[row, t].set_yticks([])
+            axes[0, t].set_title(f"t={t}" + (" obs" if t < context else ""), fontsize=6)
+        axes[0, 0].set_ylabel("real", fontsize=7)
+        axes[1, 0].set_ylabel("model", fontsize=7)
+    else:  # vectors: each dimension over time
+        fig, axes = plt.subplots(1, real.shape[1], figsize=(2.5 * real.shape[1], 2.2), squeeze=False)
+        for d in range(real.shape[1]):
+            axes[0, d].plot(real[:, d], "k", label="real")
+            axes[0, d].plot(pred[:, d], "r--", label="model")
+            axes[0, d].axvline(context - 0.5, color="grey", lw=0.5)
+            axes[0, d].set_title(f"obs[{d}]", fontsize=8)
+        axes[0, 0].legend(fontsize=6)
+    fig.suptitle(f"{algo}: first {context} frames observed, the rest imagined open loop", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def policy_returns(env, policy, episodes, seed=10_000):

@@ -351,10 +351,9 @@ def test_egocentric_view_with_reward_windows_runs(tmp_path):
 
 
 def test_checkpoint_round_trip_and_resume(tmp_path):
-    args = _tiny_main_args(tmp_path, save_figures=True)
+    args = _tiny_main_args(tmp_path)
     dreamer.main(args)
     run = tmp_path / "run"
-    assert (run / "open_loop.png").exists()
     env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(args))
     agents = []
     for _ in range(2):
@@ -427,7 +426,6 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
         dreamer.validate(dataclasses.replace(args, resume=str(good), deter=64))
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
-    
     for argv, flag in [(["--resume", str(corrupt)], "--resume"), (["--num-balls", "9"], "--num-balls")]:
         with pytest.raises(SystemExit) as exit_info:
             dreamer.parse_args(argv)

@@ -232,3 +232,31 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exit_info.value.code != 0 and flag in err.splitlines()[-1]
         assert "Traceback" not in err and "weights_only" not in err  # never torch's unsafe advice
+
+
+def test_plan_score_by_hand():
+    # rewards r_0, r_1 and the return-to-go V_1 after r_1, gamma 0.5: 1 + 0.5 * 2 + 0.25 * 8 = 4 and -1 + 0 + 0.25 * 4
+    rewards = torch.tensor([[1.0, 2.0, 8.0], [-1.0, 0.0, 4.0]])
+    torch.testing.assert_close(splt.plan_score(rewards, 0.5), torch.tensor([4.0, 0.0]))
+
+
+def test_planning_horizon_stops_at_the_episode_end():
+    # CarFollowing-v0 ends after 40 steps: with horizon 3 the last two plans may only look 2 and 1 steps ahead
+    model, windows, args = _model()
+    assert splt.episode_length(envs.CarFollowing()) == 40 and args.horizon == 3
+
+    class Braking(splt.Planner):  # plans as usual, then brakes, so that no crash ends the episode early
+        lengths = []
+
+        def rollout(self, *inputs):
+            self.lengths.append(inputs[-1])
+            return super().rollout(*inputs)
+
+        def __call__(self, obs, steps_left=None):
+            super().__call__(obs, steps_left)
+            return np.array([-1.0], np.float32)
+
+    planner = Braking(model, args, envs.CarFollowing().action_space)
+    splt.evaluate(planner, "CarFollowing-v0", episodes=1)
+    assert planner.lengths == [3] * 38 + [2, 1]
+    assert planner.last_plan[0].shape[1] == 1  # the final plan has one step

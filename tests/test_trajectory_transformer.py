@@ -207,3 +207,33 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exit_info.value.code != 0 and flag in err.splitlines()[-1]
         assert "Traceback" not in err and "weights_only" not in err  # never torch's unsafe advice
+
+
+def test_plan_score_by_hand():
+    # after two planned transitions: r_0, r_1, the value V_1 after r_1, then an unused zero; gamma 0.5:
+    # 1 + 0.5 * 2 + 0.25 * 8 = 4 and -1 + 0 + 0.25 * 4 = 0
+    rewards = torch.tensor([[1.0, 2.0, 8.0, 0.0], [-1.0, 0.0, 4.0, 0.0]])
+    torch.testing.assert_close(tt.plan_score(rewards, 0.5), torch.tensor([4.0, 0.0]))
+
+
+def test_planning_horizon_stops_at_the_episode_end():
+    # CarFollowing-v0 ends after 40 steps: with horizon 3 the last two plans may only look 2 and 1 transitions ahead
+    data = tt.envs.car_following_dataset(1000, seed=0)
+    episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
+    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    args = tt.Args(**{**TINY, "horizon": 3, "context": 2, "beam_width": 2, "n_bins": 16, "eval_episodes": 1})
+    torch.manual_seed(0)
+    model = tt.GPT(7, 16, 5 * 7, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
+
+    class Braking(tt.Planner):  # plans as usual, then brakes (action bin 0), so that no crash ends the episode
+        horizons = []
+
+        def plan(self, context, obs, horizon=None):
+            self.horizons.append(horizon)
+            super().plan(context, obs, horizon)
+            return np.array([0])
+
+    planner = Braking(model, disc, args, obs_dim=4, act_dim=1, device="cpu")
+    assert tt.episode_length(tt.envs.CarFollowing()) == 40
+    tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4)
+    assert planner.horizons == [3] * 38 + [2, 1]
