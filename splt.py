@@ -72,10 +72,15 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
 @dataclass
 class Args:
     dataset: str = arg("car_following", "car_following | PATH.npz (D4RL keys) | minari:ID")
-    env_id: str = arg("", "env to evaluate in: needed for a file or Minari dataset; a built-in one uses its own")
+    env_id: str = arg("", "env to evaluate in, for a file or Minari dataset (built-in: its own)")
     dataset_steps: int = arg(100_000, "transitions generated for the built-in dataset")
     seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
     device: str = arg("auto", "auto | cpu | cuda")
@@ -107,30 +112,37 @@ class Args:
 
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd", "batch_size",
-                 "train_steps", "horizon", "context", "eval_episodes", "log_every", "checkpoint_every"]:
+    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
+                 "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
+                 "checkpoint_every"]:
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.n_world + args.n_policy > 10:
-        raise ValueError(f"--n-world + --n-policy = {args.n_world + args.n_policy} bits would plan with "
-                         f"{2 ** (args.n_world + args.n_policy)} candidates; use at most 10 bits")
+            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    bits = args.n_world + args.n_policy
+    if bits > 10:
+        raise ValueError(f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} "
+                         f"candidates; use at most 10 bits")
     if args.context + args.horizon > args.window:
-        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in --window "
-                         f"({args.window}) transitions, the length the decoders are trained on")
+        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in "
+                         f"--window ({args.window}) transitions, the length the decoders learn")
     if args.n_embd % args.n_head:
         raise ValueError(f"--n-embd ({args.n_embd}) must be divisible by --n-head ({args.n_head})")
     if not 0 <= args.gamma <= 1 or not 0 <= args.dropout < 1:
         raise ValueError("--gamma must be in [0, 1] and --dropout in [0, 1)")
-    if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0 or args.beta < 0 or args.action_weight < 0:
-        raise ValueError("--lr must be positive; --warmup, --weight-decay, --beta, --action-weight non-negative")
-    for name, allowed in {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}.items():
+    if min(args.warmup, args.weight_decay, args.beta, args.action_weight) < 0 or args.lr <= 0:
+        raise ValueError("--lr must be positive; --warmup, --weight-decay, --beta and "
+                         "--action-weight non-negative")
+    choices = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
+    for name, allowed in choices.items():
         if getattr(args, name) not in allowed:
-            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
-    if args.dataset != "car_following" and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
-        raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
+            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
+                             f"got {getattr(args, name)!r}")
+    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
+    if args.dataset != "car_following" and not from_file:
+        raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, "
+                         f"got {args.dataset!r}")
     if args.dataset == "car_following" and args.env_id not in ("", "CarFollowing-v0"):
-        raise ValueError(f"--env-id: the built-in dataset car_following is evaluated in CarFollowing-v0, its own "
-                         f"env; --env-id {args.env_id} is for --dataset PATH.npz or minari:ID")
+        raise ValueError("--env-id: the built-in dataset car_following is evaluated in its own "
+                         "env, CarFollowing-v0; --env-id is for PATH.npz or minari:ID")
     if os.path.isfile(args.dataset):
         try:
             envs.load_dataset(args.dataset)
@@ -147,16 +159,18 @@ RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_epis
 
 
 def check_resume(args):
-    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
         saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
-    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    now = dataclasses.asdict(args)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
     if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- latent maths -----------------------------------
@@ -226,10 +240,12 @@ class SelfAttention(nn.Module):
         """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = past keys + L; past (k, v) (B,
         nh, S-L, hs)."""
         B, L, C = x.shape
-        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
+        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2)
+                   for t in self.qkv(x).split(C, 2))
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0)
+        dropout = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
         return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
 
 
@@ -238,7 +254,8 @@ class Block(nn.Module):
         super().__init__()
         self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
         self.attn = SelfAttention(n_embd, n_head, dropout)
-        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(), nn.Linear(4 * n_embd, n_embd),
+        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(),
+                                 nn.Linear(4 * n_embd, n_embd),
                                  nn.Dropout(dropout))
 
     def forward(self, x, allowed, past=None):
@@ -266,8 +283,8 @@ class Transformer(nn.Module):
         """z-scored states (B, T, N) and actions (B, T, M) -> interleaved tokens (B, 2T, C): s_0,
         a_0, s_1, ... With only one of the two, the tokens of that kind alone (used when planning
         appends one token)."""
-        parts = [self.obs_embed(obs) if obs is not None else None, self.act_embed(act) if act is not None else None]
-        parts = [p for p in parts if p is not None]
+        pairs = ((self.obs_embed, obs), (self.act_embed, act))
+        parts = [embed(x) for embed, x in pairs if x is not None]
         x = torch.stack(parts, 2).flatten(1, 2) if len(parts) == 2 else parts[0]
         return self.embed_ln(x)
 
@@ -279,7 +296,8 @@ class Transformer(nn.Module):
         x = x + self.pos[start:start + L] + (0 if offset is None else offset)
         S = start + L
         if self.causal:
-            allowed = torch.arange(S, device=x.device)[None, :] <= torch.arange(start, S, device=x.device)[:, None]
+            keys = torch.arange(S, device=x.device)
+            allowed = keys[None, :] <= keys[start:, None]
         else:
             allowed = valid[:, None, None, :] if valid is not None else None
         x, layers = self.drop(x), []
@@ -298,20 +316,21 @@ class SPLT(nn.Module):
         self.obs_dim, self.act_dim = obs_dim, act_dim
         for name, value in stats.items():  # obs/act/diff/reward/value: mean and std
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
-        size = dict(n_tokens=2 * args.window, n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd,
-                    dropout=args.dropout)
+        size = dict(n_tokens=2 * args.window, n_layer=args.n_layer, n_head=args.n_head,
+                    n_embd=args.n_embd, dropout=args.dropout)
         self.world_enc = Transformer(obs_dim, act_dim, causal=False, **size)
         self.policy_enc = Transformer(obs_dim, act_dim, causal=False, **size)
         self.world_dec = Transformer(obs_dim, act_dim, causal=True, **size)
         self.policy_dec = Transformer(obs_dim, act_dim, causal=True, **size)
         C = args.n_embd
-        self.world_logits, self.policy_logits = nn.Linear(C, args.n_world), nn.Linear(C, args.n_policy)
-        self.world_bits = nn.Parameter(torch.randn(2, args.n_world, C) * 0.02)  # [value 0 | value 1] per bit
+        self.world_logits = nn.Linear(C, args.n_world)
+        self.policy_logits = nn.Linear(C, args.n_policy)
+        self.world_bits = nn.Parameter(torch.randn(2, args.n_world, C) * 0.02)  # [bit 0 | bit 1]
         self.policy_bits = nn.Parameter(torch.randn(2, args.n_policy, C) * 0.02)
         self.world_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
         self.policy_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
         self.action_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, act_dim))  # from s_t tokens
-        self.world_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, obs_dim + 2))  # from a_t: ds, r, V
+        self.world_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, obs_dim + 2))  # a_t: ds, r, V
         self.apply(self._init)
 
     @staticmethod
@@ -328,7 +347,8 @@ class SPLT(nn.Module):
         n_pi)."""
         tok_valid = valid.repeat_interleave(2, 1)  # (B, 2T)
         out = []
-        for enc, head in ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits)):
+        pairs = ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits))
+        for enc, head in pairs:
             h, _ = enc(enc.embed(obs_n, act_n), valid=tok_valid)
             w = tok_valid.float()[..., None]
             out.append(head((h * w).sum(1) / w.sum(1).clamp(min=1)))  # mean over the valid tokens
@@ -353,10 +373,12 @@ class SPLT(nn.Module):
         decoders."""
         world_logits, policy_logits = self.encode(obs_n, act_n, valid)
         z_w, z_pi = straight_through_bits(world_logits), straight_through_bits(policy_logits)
-        hp, _ = self.policy_dec(self.policy_dec.embed(obs_n, act_n), offset=self.latent_offset(z_pi, "policy"))
-        hw, _ = self.world_dec(self.world_dec.embed(obs_n, act_n), offset=self.latent_offset(z_w, "world"))
+        hp, _ = self.policy_dec(self.policy_dec.embed(obs_n, act_n),
+                                offset=self.latent_offset(z_pi, "policy"))
+        hw, _ = self.world_dec(self.world_dec.embed(obs_n, act_n),
+                               offset=self.latent_offset(z_w, "world"))
         action = self.action_head(hp[:, 0::2])  # from every s_t token: a_t
-        diff, reward, value = self.world_out(hw[:, 1::2])  # from every a_t token: s_{t+1} - s_t, r_t, V_t
+        diff, reward, value = self.world_out(hw[:, 1::2])  # from each a_t: s_{t+1} - s_t, r_t, V_t
         return {"action": action, "diff": diff, "reward": reward, "value": value,
                 "world_logits": world_logits, "policy_logits": policy_logits}
 
@@ -372,12 +394,14 @@ def splt_loss(out, targets, valid, action_weight, beta):
         err = (pred - target) ** 2
         return ((err.sum(-1) if err.dim() == 3 else err) * m).sum() / n
 
-    pieces = {"action": sq(out["action"], targets["action"]), "state": sq(out["diff"], targets["diff"]),
-              "reward": sq(out["reward"], targets["reward"]), "value": sq(out["value"], targets["value"]),
+    pieces = {"action": sq(out["action"], targets["action"]),
+              "state": sq(out["diff"], targets["diff"]),
+              "reward": sq(out["reward"], targets["reward"]),
+              "value": sq(out["value"], targets["value"]),
               "kl_world": bernoulli_kl(out["world_logits"]).sum(-1).mean(),
               "kl_policy": bernoulli_kl(out["policy_logits"]).sum(-1).mean()}
-    total = action_weight * pieces["action"] + pieces["state"] + pieces["reward"] + pieces["value"] + \
-        beta * (pieces["kl_world"] + pieces["kl_policy"])
+    total = action_weight * pieces["action"] + pieces["state"] + pieces["reward"] + pieces["value"]
+    total = total + beta * (pieces["kl_world"] + pieces["kl_policy"])
     return total, pieces
 
 
@@ -394,7 +418,8 @@ def load_data(args):
 def dataset_stats(episodes):
     """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards,
     returns."""
-    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in ("obs", "act", "diff", "reward", "value")}
+    keys = ("obs", "act", "diff", "reward", "value")
+    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in keys}
     stats = {}
     for k, v in cat.items():
         stats[k + "_mean"], stats[k + "_std"] = v.mean(0), v.std(0) + 1e-6
@@ -414,7 +439,8 @@ class Windows:
             r = ep["rewards"].astype(np.float32)
             self.episodes.append({"obs": obs, "act": act, "diff": nxt - obs, "reward": r,
                                   "value": returns_to_go(r, gamma)})
-        self.index = [(e, t) for e, ep in enumerate(self.episodes) for t in range(len(ep["reward"]))]
+        self.index = [(e, t) for e, ep in enumerate(self.episodes)
+                      for t in range(len(ep["reward"]))]
 
     def sample(self, batch_size, rng):
         """Dict of float tensors (B, K, .) for obs/act/diff and (B, K) for reward/value, plus valid
@@ -463,7 +489,8 @@ class Planner:
 
     def __init__(self, model, args, action_space=None, device="cpu"):
         self.model, self.args, self.space, self.device = model, args, action_space, device
-        self.policy_codes, self.world_codes = all_latent_codes(args.n_policy), all_latent_codes(args.n_world)
+        self.policy_codes = all_latent_codes(args.n_policy)
+        self.world_codes = all_latent_codes(args.n_world)
         P, W = len(self.policy_codes), len(self.world_codes)
         # Candidate row r = i * W + j pairs policy code i with world code j.
         self.z_pi = self.policy_codes.repeat_interleave(W, 0).to(device)
@@ -482,9 +509,10 @@ class Planner:
         R = len(self.z_pi)
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
-        prefix = lambda dec: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]), dec.embed(obs_n[None, -1:])], 1)
-        hp, cache_p = m.policy_dec(prefix(m.policy_dec).expand(R, -1, -1), 0, off_pi)  # s_0, a_0, ..., s_c
-        start_w, pending_w = 0, prefix(m.world_dec).expand(R, -1, -1)  # the world decoder runs with a_c
+        prefix = lambda dec: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]),
+                                        dec.embed(obs_n[None, -1:])], 1)  # s_0, a_0, ..., s_c
+        hp, cache_p = m.policy_dec(prefix(m.policy_dec).expand(R, -1, -1), 0, off_pi)
+        start_w, pending_w = 0, prefix(m.world_dec).expand(R, -1, -1)  # world decoder: after a_c
         cache_w, pos = None, hp.shape[1]
         state = obs_n[-1].expand(R, -1)
         rewards = torch.zeros(R, horizon + 1, device=self.device)
@@ -495,13 +523,14 @@ class Planner:
             hw, cache_w = m.world_dec(torch.cat([pending_w, tok_a], 1), start_w, off_w, cache_w)
             diff, r, v = m.world_out(hw[:, -1])
             rewards[:, t] = r * m.reward_std + m.reward_mean
-            rewards[:, t + 1] = v * m.value_std + m.value_mean  # gamma^(t+1) V_t closes the score at step t
-            nxt = state * m.obs_std + m.obs_mean + diff * m.diff_std + m.diff_mean  # s_{t+1} = s_t + ds
+            rewards[:, t + 1] = v * m.value_std + m.value_mean  # V_t closes the score at step t
+            nxt = state * m.obs_std + m.obs_mean + diff * m.diff_std + m.diff_mean  # s_t + ds
             state = (nxt - m.obs_mean) / m.obs_std
             actions.append(action)
             states.append(state)
             if t < horizon - 1:
-                new_p = torch.cat([m.policy_dec.embed(act=action[:, None]), m.policy_dec.embed(state[:, None])], 1)
+                new_p = torch.cat([m.policy_dec.embed(act=action[:, None]),
+                                   m.policy_dec.embed(state[:, None])], 1)
                 hp, cache_p = m.policy_dec(new_p, pos, off_pi, cache_p)
                 start_w, pending_w, pos = pos + 1, m.world_dec.embed(state[:, None]), pos + 2
         scores = plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))
@@ -512,17 +541,20 @@ class Planner:
     @torch.no_grad()
     def __call__(self, obs, steps_left=None):
         """The action for `obs`; with `steps_left` (steps until the episode ends, this one included)
-        the plan stops at the episode's end: horizon min(H, steps_left), as the authors' planners."""
+        the plan stops at the episode's end: horizon min(H, steps_left), as the authors'."""
         a = self.args
         horizon = a.horizon if steps_left is None else max(1, min(a.horizon, steps_left))
         hist = self.history[-a.context:]
         obs_t = torch.as_tensor(np.asarray(obs, np.float32).reshape(-1), device=self.device)
-        obs_hist = torch.stack([h[0] for h in hist]) if hist else obs_t.new_zeros(0, self.model.obs_dim)
-        act_hist = torch.stack([h[1] for h in hist]) if hist else obs_t.new_zeros(0, self.model.act_dim)
+        obs_hist = obs_t.new_zeros(0, self.model.obs_dim)
+        act_hist = obs_t.new_zeros(0, self.model.act_dim)
+        if hist:  # the last `context` real transitions
+            obs_hist = torch.stack([h[0] for h in hist])
+            act_hist = torch.stack([h[1] for h in hist])
         scores, actions, states = self.rollout(obs_hist, act_hist, obs_t, horizon)
         i = robust_choice(scores, a.aggregate)
         self.last_scores, self.last_plan = scores, (actions, states)
-        action = actions[i * len(self.world_codes), 0]  # the first action depends on the policy code only
+        action = actions[i * len(self.world_codes), 0]  # the first action: the policy code's only
         if self.space is not None:
             action = action.clamp(torch.as_tensor(self.space.low, device=self.device),
                                   torch.as_tensor(self.space.high, device=self.device))
@@ -559,8 +591,10 @@ def evaluate(planner, env_id, episodes):
 
 # ------------------------------------------------- main -------------------------------------------
 def save_checkpoint(path, model, opt, step, args, rng):
-    state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "args": dataclasses.asdict(args),
-             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+            "python": random.getstate()}
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+             "args": dataclasses.asdict(args), "rng": rngs}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic
 
@@ -599,15 +633,16 @@ def main(args):
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])
 
-    run_dir = args.run_dir or f"runs/splt__{args.dataset.replace('/', '_')}__{args.seed}__{int(time.time())}"
+    dataset = args.dataset.replace("/", "_")
+    run_dir = args.run_dir or f"runs/splt__{dataset}__{args.seed}__{int(time.time())}"
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(run_dir)
-    fields = ["step", "loss", "action", "state", "reward", "value", "kl_world", "kl_policy", "lr", "steps_per_s",
-              "eval_return", "eval_crash_rate"]
+    fields = ["step", "loss", "action", "state", "reward", "value", "kl_world", "kl_policy", "lr",
+              "steps_per_s", "eval_return", "eval_crash_rate"]
     csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
     log = csv.DictWriter(csv_file, fields)
     if csv_file.tell() == 0:
@@ -621,7 +656,8 @@ def main(args):
         for group in opt.param_groups:
             group["lr"] = learning_rate(step - 1, args)
         batch, valid = windows.sample(args.batch_size, rng)
-        loss, pieces = batch_loss(model, {k: v.to(device) for k, v in batch.items()}, valid.to(device), args)
+        batch = {k: v.to(device) for k, v in batch.items()}
+        loss, pieces = batch_loss(model, batch, valid.to(device), args)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -636,15 +672,15 @@ def main(args):
             csv_file.flush()
             for k in ["loss", *pieces]:
                 writer.add_scalar(f"losses/{k}", row[k], step)
-            print(f"step {step} | loss {row['loss']:.4f} | action {row['action']:.3f} | state {row['state']:.3f} | "
-                  f"reward {row['reward']:.3f} | value {row['value']:.3f} | {row['steps_per_s']:.1f} steps/s",
-                  flush=True)
+            print(f"step {step} | loss {row['loss']:.4f} | action {row['action']:.3f} | "
+                  f"state {row['state']:.3f} | reward {row['reward']:.3f} | "
+                  f"value {row['value']:.3f} | {row['steps_per_s']:.1f} steps/s", flush=True)
             totals = []
         if step % args.checkpoint_every == 0 or step == args.train_steps:
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, step, args, rng)
 
     result = {"run_dir": run_dir, "step": max(step, step0), "loss": row.get("loss", float("nan")),
-              "steps_per_s": (step - step0) / (time.time() - start) if step > step0 else float("nan")}
+              "steps_per_s": (step - step0) / (time.time() - start) if step > step0 else math.nan}
     if env_id:
         model.eval()
         planner = Planner(model, args, envs.make_env(env_id).action_space, device)
@@ -655,8 +691,8 @@ def main(args):
         log.writerow({"step": result["step"], "eval_return": result["eval_return"],
                       "eval_crash_rate": result["eval_crash_rate"]})
         writer.add_scalar("charts/eval_return", result["eval_return"], result["step"])
-        print(f"evaluation ({args.aggregate} over world codes) over {len(returns)} episodes: return "
-              f"{result['eval_return']:.2f} | crash rate {result['eval_crash_rate']:.2f} | "
+        print(f"evaluation ({args.aggregate} over world codes) over {len(returns)} episodes: "
+              f"return {result['eval_return']:.2f} | crash rate {result['eval_crash_rate']:.2f} | "
               f"{result['eval_seconds'] / max(n_steps, 1) * 1000:.1f} ms per step", flush=True)
     writer.close()
     csv_file.close()
@@ -669,7 +705,7 @@ def parse_args(argv=None):
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default,
+        parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
                             help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:

@@ -81,10 +81,16 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
 @dataclass
 class Args:
-    dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | PATH.npz | minari:ID")
-    env_id: str = arg("", "env to evaluate in: needed for a file or Minari dataset; a built-in one uses its own")
+    dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | "
+                                         "PATH.npz | minari:ID")
+    env_id: str = arg("", "env to evaluate in, for a file or Minari dataset (built-ins: their own)")
     task: str = arg("offline_rl", "offline_rl | imitation | goal")
     dataset_steps: int = arg(100_000, "transitions generated for the built-in datasets")
     seed: int = arg(0, "seeds random, numpy, torch, the dataset and the env")
@@ -92,7 +98,7 @@ class Args:
     n_bins: int = arg(100, "bins per dimension")
     strategy: str = arg("quantile", "quantile | uniform")
     gamma: float = arg(0.99, "discount of the return-to-go and of the planner")
-    termination_penalty: float = arg(0.0, "added to the reward of real terminals (the reference: -100 on D4RL)")
+    termination_penalty: float = arg(0.0, "added to the reward of real terminals (reference: -100)")
     n_layer: int = arg(4, "transformer blocks")
     n_head: int = arg(4, "attention heads")
     n_embd: int = arg(128, "embedding width")
@@ -109,22 +115,22 @@ class Args:
     beam_width: int = arg(32, "beams kept")
     n_expand: int = arg(2, "samples per beam and planned transition (offline RL)")
     cdf_act: float = arg(0.6, "inverse top-p cut for sampled action tokens")
-    decode: str = arg("beam", "imitation / goal: beam (most likely action tokens) | sample (after the --cdf-act cut)")
+    decode: str = arg("beam", "imitation, goal: beam (likeliest actions) | sample (--cdf-act cut)")
     eval_episodes: int = arg(100, "evaluation episodes")
     log_every: int = arg(200, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from")
-    run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__{seed}__{time})")
+    run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens", "batch_size",
-                 "train_steps", "horizon", "context", "beam_width", "n_expand", "eval_episodes", "log_every",
-                 "checkpoint_every"]:
+    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens",
+                 "batch_size", "train_steps", "horizon", "context", "beam_width", "n_expand",
+                 "eval_episodes", "log_every", "checkpoint_every"]:
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
     if args.n_bins < 2:
         raise ValueError(f"--n-bins must be at least 2, got {args.n_bins}")
     if args.n_embd % args.n_head:
@@ -138,15 +144,18 @@ def validate(args):
                "device": ("auto", "cpu", "cuda")}
     for name, allowed in choices.items():
         if getattr(args, name) not in allowed:
-            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
+                             f"got {getattr(args, name)!r}")
     builtin = ("car_following", "car_following_idm", "four_rooms")
-    if args.dataset not in builtin and not args.dataset.startswith("minari:") and not os.path.isfile(args.dataset):
-        raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing .npz file, "
-                         f"got {args.dataset!r}")
-    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0", "four_rooms": "FourRooms-v0"}
+    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
+    if args.dataset not in builtin and not from_file:
+        raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing "
+                         f".npz file, got {args.dataset!r}")
+    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
+           "four_rooms": "FourRooms-v0"}
     if args.dataset in own and args.env_id not in ("", own[args.dataset]):
-        raise ValueError(f"--env-id: the built-in dataset {args.dataset} is evaluated in {own[args.dataset]}, "
-                         f"its own env; --env-id {args.env_id} is for --dataset PATH.npz or minari:ID")
+        raise ValueError(f"--env-id: the built-in dataset {args.dataset} is evaluated in its own "
+                         f"env, {own[args.dataset]}; --env-id is for PATH.npz or minari:ID")
     if args.task == "goal" and args.dataset != "four_rooms":
         raise ValueError("--task goal needs --dataset four_rooms (goals are FourRooms cells)")
     if os.path.isfile(args.dataset):
@@ -165,16 +174,18 @@ RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_epis
 
 
 def check_resume(args):
-    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
         saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
-    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    now = dataclasses.asdict(args)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
     if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- tokens -----------------------------------------
@@ -195,7 +206,7 @@ class Discretizer:
 
     def __init__(self, data, n_bins, strategy="quantile"):
         data = np.asarray(data, np.float64)
-        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max included)
+        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max too)
             edges = np.quantile(data, np.linspace(0, 1, n_bins + 1), axis=0)
         elif strategy == "uniform":
             edges = np.linspace(data.min(0), data.max(0), n_bins + 1)
@@ -209,7 +220,8 @@ class Discretizer:
         all)."""
         x = np.asarray(x, np.float64)
         dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
-        bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1 for i, d in enumerate(dims)], -1)
+        bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1
+                         for i, d in enumerate(dims)], -1)
         return np.clip(bins, 0, self.n_bins - 1)
 
     def decode(self, bins, dims=None):
@@ -268,7 +280,7 @@ class Windows:
     def __init__(self, episodes, discretizer, length, goals=None):
         self.length, self.D = length, episodes[0].shape[1]
         self.bins = [discretizer.encode(ep) for ep in episodes]  # list of (T_e, D)
-        self.goals = None if not goals else [discretizer.encode(g, dims=range(len(g))) for g in goals]
+        self.goals = [discretizer.encode(g, dims=range(len(g))) for g in goals] if goals else None
         self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
 
     def sample(self, batch_size, rng):
@@ -283,7 +295,8 @@ class Windows:
             bins[i, :len(piece)], mask[i, :len(piece)] = piece, 1.0
             if self.goals is not None:
                 goals.append(self.goals[e])
-        out = [torch.from_numpy(bins.reshape(batch_size, -1)), torch.from_numpy(mask.reshape(batch_size, -1))]
+        out = [torch.from_numpy(bins.reshape(batch_size, -1)),
+               torch.from_numpy(mask.reshape(batch_size, -1))]
         return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
 
 
@@ -298,10 +311,12 @@ class SelfAttention(nn.Module):
         """x (B, L, C); allowed (L, S) bool, S = past keys + L; past: (k, v) each (B, nh, S - L,
         hs)."""
         B, L, C = x.shape
-        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in self.qkv(x).split(C, 2))
+        q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2)
+                   for t in self.qkv(x).split(C, 2))
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)  # (B, nh, S, hs)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0)
+        dropout = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
         return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
 
 
@@ -310,8 +325,8 @@ class Block(nn.Module):
         super().__init__()
         self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
         self.attn = SelfAttention(n_embd, n_head, dropout)
-        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(), nn.Linear(4 * n_embd, n_embd),
-                                 nn.Dropout(dropout))
+        self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(),
+                                 nn.Linear(4 * n_embd, n_embd), nn.Dropout(dropout))
 
     def forward(self, x, allowed, past=None):
         a, present = self.attn(self.ln_1(x), allowed, past)
@@ -338,7 +353,7 @@ class GPT(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.blocks = nn.ModuleList([Block(n_embd, n_head, dropout) for _ in range(n_layer)])
         self.ln_f = nn.LayerNorm(n_embd)
-        self.head = nn.Parameter(torch.randn(D, n_embd, n_bins) * 0.02)  # one head per position in the transition
+        self.head = nn.Parameter(torch.randn(D, n_embd, n_bins) * 0.02)  # one per position in D
         self.apply(self._init)
 
     @staticmethod
@@ -352,8 +367,9 @@ class GPT(nn.Module):
         """x (B, L, C) at query_pos; key_pos (S,) the positions of all keys (-1: goal prefix, always
         visible)."""
         D = self.D
-        visible = (key_pos < 0) | (key_pos % D != D - 1)  # the reference hides every value token as a key
-        allowed = visible[None, :] & ((key_pos[None, :] <= query_pos[:, None]) | (key_pos[None, :] < 0))
+        visible = (key_pos < 0) | (key_pos % D != D - 1)  # as the reference: no value is a key
+        causal = (key_pos[None, :] <= query_pos[:, None]) | (key_pos[None, :] < 0)
+        allowed = visible[None, :] & causal
         x = self.drop(x)
         layers = []
         for i, block in enumerate(self.blocks):
@@ -378,7 +394,7 @@ class GPT(nn.Module):
         key_pos = query_pos if cache is None else torch.cat([cache["pos"], query_pos])
         h, cache = self._run(x, key_pos, query_pos, cache)
         h = self.ln_f(h)
-        heads = self.head[(query_pos + 1) % self.D]  # (L, C, n_bins): the head of the next token's dimension
+        heads = self.head[(query_pos + 1) % self.D]  # (L, C, n_bins): the next token's dimension
         return torch.einsum("blc,lcn->bln", h, heads), cache
 
 
@@ -402,7 +418,7 @@ def filter_cdf(logits, threshold):
     probs = logits.softmax(-1)
     sorted_probs, _ = probs.sort(-1)  # ascending
     below = sorted_probs.cumsum(-1) < threshold
-    cut = (sorted_probs * below).max(-1, keepdim=True).values  # the largest probability still inside the cut
+    cut = (sorted_probs * below).max(-1, keepdim=True).values  # the largest probability cut
     return logits.masked_fill((probs <= cut) & below.any(-1, keepdim=True), -1e9)
 
 
@@ -445,7 +461,7 @@ class Planner:
     def __init__(self, model, disc, args, obs_dim, act_dim, device):
         self.model, self.disc, self.args, self.device = model, disc, args, device
         self.obs_dim, self.act_dim, self.D = obs_dim, act_dim, obs_dim + act_dim + 2
-        self.value_bin0 = int(disc.encode(np.zeros(1), dims=[self.D - 1])[0])  # placeholder for context values
+        self.value_bin0 = int(disc.encode(np.zeros(1), dims=[self.D - 1])[0])  # context V stand-in
 
     def step(self, tokens, cache):
         """Feed one new token per row; its position is the cache's last position + 1."""
@@ -457,8 +473,10 @@ class Planner:
         (logits, cache)."""
         bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
         x = torch.as_tensor(bins, device=self.device)[None]
-        cache = None if goal is None else self.model.encode_goal(
-            torch.as_tensor(self.disc.encode(goal, dims=range(len(goal))), device=self.device)[None])
+        cache = None
+        if goal is not None:
+            goal_bins = self.disc.encode(goal, dims=range(len(goal)))
+            cache = self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device)[None])
         logits, cache = self.model(x, start=0, cache=cache)
         return logits[:, -1], cache
 
@@ -466,10 +484,10 @@ class Planner:
         """The bins of a real transition for the context (its value token is a placeholder the model
         never sees)."""
         rv = self.disc.encode(np.array([reward]), dims=[self.D - 2])
+        action = np.asarray(action, np.float64).reshape(-1)
+        act_dims = range(self.obs_dim, self.obs_dim + self.act_dim)
         return np.concatenate([self.disc.encode(obs, dims=range(self.obs_dim)),
-                               self.disc.encode(np.asarray(action, np.float64).reshape(-1),
-                                                dims=range(self.obs_dim, self.obs_dim + self.act_dim)),
-                               rv, [self.value_bin0]])
+                               self.disc.encode(action, dims=act_dims), rv, [self.value_bin0]])
 
     @torch.no_grad()
     def imitate(self, context, obs, goal=None):
@@ -482,15 +500,16 @@ class Planner:
             return seqs[0].cpu().numpy()
         tokens = []
         for i in range(self.act_dim):
-            tokens.append(torch.multinomial(filter_cdf(logits, self.args.cdf_act).softmax(-1), 1)[:, 0])
+            probs = filter_cdf(logits, self.args.cdf_act).softmax(-1)
+            tokens.append(torch.multinomial(probs, 1)[:, 0])
             if i < self.act_dim - 1:
                 logits, cache = self.step(tokens[-1], cache)
         return torch.cat(tokens).cpu().numpy()
 
     @torch.no_grad()
     def plan(self, context, obs, horizon=None):
-        """Offline RL (the reference's `beam_plan`): returns the first action's bins of the best beam,
-        planning `horizon` transitions (default --horizon; evaluate() stops it at the episode's end)."""
+        """Offline RL (the reference's `beam_plan`): the first action's bins of the best beam, after
+        planning `horizon` transitions (default --horizon; evaluate() stops at the episode end)."""
         a = self.args
         H = horizon or a.horizon
         logits, cache = self.prefix(context, obs)
@@ -498,22 +517,25 @@ class Planner:
         logits, cache = logits.expand(W, -1), reorder_cache(cache, torch.zeros(W, dtype=torch.long))
         rewards = torch.zeros(W, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
         actions = torch.zeros(W, 0, dtype=torch.long, device=self.device)
-        centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32, device=self.device)  # r, V
+        centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32,
+                                  device=self.device)  # bin midpoints of r and V
         for t in range(H):
-            index = torch.arange(len(logits), device=self.device).repeat(a.n_expand)  # expand every beam
-            logits, cache, rewards, actions = logits[index], reorder_cache(cache, index), rewards[index], actions[index]
+            index = torch.arange(len(logits), device=self.device).repeat(a.n_expand)  # expand beams
+            logits, rewards, actions = logits[index], rewards[index], actions[index]
+            cache = reorder_cache(cache, index)
             for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
                 token = torch.multinomial(filter_cdf(logits, a.cdf_act).softmax(-1), 1)[:, 0]
                 actions = torch.cat([actions, token[:, None]], 1)
                 logits, cache = self.step(token, cache)
             expected = []
-            for d in range(2):  # reward and value: expectations over their bins; feed the most likely bin
+            for d in range(2):  # reward, value: expectations over the bins; feed the likeliest bin
                 probs = logits.softmax(-1)
                 expected.append(probs @ centers[d])
                 logits, cache = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
             keep = plan_score(rewards, a.gamma).topk(W).indices
-            logits, cache, rewards, actions = logits[keep], reorder_cache(cache, keep), rewards[keep], actions[keep]
+            logits, rewards, actions = logits[keep], rewards[keep], actions[keep]
+            cache = reorder_cache(cache, keep)
             if t < H - 1:
                 for _ in range(self.obs_dim):  # the next state, greedily
                     logits, cache = self.step(logits.argmax(-1), cache)
@@ -527,7 +549,8 @@ def load_data(args):
     if args.dataset == "car_following":
         return envs.car_following_dataset(args.dataset_steps, args.seed), "CarFollowing-v0"
     if args.dataset == "car_following_idm":  # one careful driver (the best IDM headway) to imitate
-        return envs.car_following_dataset(args.dataset_steps, args.seed, headway=0.4), "CarFollowing-v0"
+        data = envs.car_following_dataset(args.dataset_steps, args.seed, headway=0.4)
+        return data, "CarFollowing-v0"
     if args.dataset == "four_rooms":
         return envs.four_rooms_dataset(args.dataset_steps, args.seed), "FourRooms-v0"
     if args.dataset.startswith("minari:"):
@@ -538,7 +561,8 @@ def load_data(args):
 def make_optimizer(model, args):
     """AdamW with weight decay on matrices only (linear weights and the output heads), as in
     minGPT."""
-    decay = [p for n, p in model.named_parameters() if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
+    decay = [p for n, p in model.named_parameters()
+             if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
     decay.append(model.head)
     rest = [p for p in model.parameters() if all(p is not q for q in decay)]
     return torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
@@ -554,7 +578,7 @@ def learning_rate(step, args):
 
 
 def batch_loss(model, bins, mask, goals, weights):
-    x, y, m = bins[:, :-1], bins[:, 1:], mask[:, 1:]  # teacher forcing: token i predicts token i + 1
+    x, y, m = bins[:, :-1], bins[:, 1:], mask[:, 1:]  # teacher forcing: token i predicts i + 1
     cache = model.encode_goal(goals) if goals is not None else None
     logits, _ = model(x, 0, cache)
     w = weights[torch.arange(1, bins.shape[1], device=bins.device) % model.D]
@@ -581,13 +605,14 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
             obs, info = env.reset(seed=10_000 + i)
         context, total, done, t = [], 0.0, False, 0
         while not done:
-            if goal_dims is not None:  # goal reaching: the goal leaves the state and becomes the prefix
+            if goal_dims is not None:  # goal reaching: the goal leaves the state for the prefix
                 state, goal = np.delete(obs, goal_dims), obs[list(goal_dims)]
                 bins = planner.imitate(context[-args.context:], state, goal)
             else:
                 state = obs
-                if args.task == "offline_rl":  # the plan stops at the episode's end, as the SPLT authors'
-                    bins = planner.plan(context[-args.context:], obs, length and min(args.horizon, length - t))
+                if args.task == "offline_rl":  # the plan stops at the episode's end (SPLT authors')
+                    horizon = length and min(args.horizon, length - t)
+                    bins = planner.plan(context[-args.context:], obs, horizon)
                 else:
                     bins = planner.imitate(context[-args.context:], obs)
             action = to_env_action(bins, planner.disc, dims, space)
@@ -600,9 +625,10 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
 
 
 def save_checkpoint(path, model, opt, disc, step, args, rng):
-    state = {"model": model.state_dict(), "opt": opt.state_dict(), "disc": disc.state_dict(), "step": step,
-             "args": dataclasses.asdict(args), "rng": {"numpy": rng.bit_generator.state,
-                                                        "torch": torch.get_rng_state(), "python": random.getstate()}}
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+            "python": random.getstate()}
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "disc": disc.state_dict(),
+             "step": step, "args": dataclasses.asdict(args), "rng": rngs}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic
 
@@ -617,16 +643,18 @@ def main(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     data, env_id = load_data(args)
-    goal_dims = (2, 3) if args.task == "goal" else None  # FourRooms: [agent_row, agent_col | goal_row, goal_col]
+    goal_dims = (2, 3) if args.task == "goal" else None  # FourRooms: [agent r, c, goal r, c]
     episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
     obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
     act_dim = episodes[0].shape[1] - obs_dim - 2
     D, length = episodes[0].shape[1], args.context + args.horizon
     if length * D > args.max_tokens:
-        raise ValueError(f"--context + --horizon = {length} transitions of {D} tokens exceed --max-tokens "
-                         f"{args.max_tokens}")
-    joined = np.concatenate(episodes + ([np.concatenate([np.stack(goals), np.zeros((len(goals), D - 2))], 1)]
-                                        if goals else []))
+        raise ValueError(f"--context + --horizon = {length} transitions of {D} tokens exceed "
+                         f"--max-tokens {args.max_tokens}")
+    goal_rows = []
+    if goals:  # goal cells are binned with the state dimensions
+        goal_rows = [np.concatenate([np.stack(goals), np.zeros((len(goals), D - 2))], 1)]
+    joined = np.concatenate(episodes + goal_rows)
     disc = Discretizer(joined, args.n_bins, args.strategy)  # goal cells share the state dims' bins
     windows = Windows(episodes, disc, length, goals)
     model = GPT(D, args.n_bins, length * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
@@ -644,7 +672,8 @@ def main(args):
         random.setstate(state["rng"]["python"])
         windows = Windows(episodes, disc, length, goals)
 
-    run_dir = args.run_dir or f"runs/trajectory_transformer__{args.dataset.replace('/', '_')}__{args.seed}__" \
+    dataset = args.dataset.replace("/", "_")
+    run_dir = args.run_dir or f"runs/trajectory_transformer__{dataset}__{args.seed}__" \
                               f"{int(time.time())}"
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -653,7 +682,8 @@ def main(args):
 
     writer = SummaryWriter(run_dir)
     csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
-    log = csv.DictWriter(csv_file, ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"])
+    fields = ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"]
+    log = csv.DictWriter(csv_file, fields)
     if csv_file.tell() == 0:
         log.writeheader()
     print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
@@ -664,7 +694,8 @@ def main(args):
     for step in range(step0 + 1, args.train_steps + 1):
         for group in opt.param_groups:
             group["lr"] = learning_rate(step - 1, args)
-        bins, mask, goal_bins = (t if t is None else t.to(device) for t in windows.sample(args.batch_size, rng))
+        batch = windows.sample(args.batch_size, rng)
+        bins, mask, goal_bins = (t if t is None else t.to(device) for t in batch)
         loss = batch_loss(model, bins, mask, goal_bins, weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -678,10 +709,12 @@ def main(args):
             log.writerow(row)
             csv_file.flush()
             writer.add_scalar("losses/train", row["loss"], step)
-            print(f"step {step} | loss {row['loss']:.4f} | lr {row['lr']:.2e} | {tps:.0f} tokens/s", flush=True)
+            print(f"step {step} | loss {row['loss']:.4f} | lr {row['lr']:.2e} | {tps:.0f} tokens/s",
+                  flush=True)
             losses = []
         if step % args.checkpoint_every == 0 or step == args.train_steps:
-            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, disc, step, args, rng)
+            path = os.path.join(run_dir, "checkpoint.pt")
+            save_checkpoint(path, model, opt, disc, step, args, rng)
 
     last_loss = float(np.mean(losses)) if losses else row["loss"] if step > step0 else float("nan")
     result = {"run_dir": run_dir, "step": max(step, step0), "loss": last_loss}
@@ -692,10 +725,11 @@ def main(args):
         returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
         result.update(eval_return=float(np.mean(returns)), eval_success=float(np.mean(successes)),
                       eval_seconds=time.time() - t0, eval_episodes=len(returns), eval_steps=n_steps)
-        log.writerow({"step": step, "eval_return": result["eval_return"], "eval_success": result["eval_success"]})
+        log.writerow({"step": step, "eval_return": result["eval_return"],
+                      "eval_success": result["eval_success"]})
         writer.add_scalar("charts/eval_return", result["eval_return"], step)
-        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f} | "
-              f"success {result['eval_success']:.2f}", flush=True)
+        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f} "
+              f"| success {result['eval_success']:.2f}", flush=True)
     writer.close()
     csv_file.close()
     return result
@@ -707,7 +741,7 @@ def parse_args(argv=None):
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name, type=kind, default=field.default,
+        parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
                             help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
