@@ -89,6 +89,11 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
 @dataclass
 class Args:
     env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
@@ -139,35 +144,39 @@ class Args:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
+POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
+            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
+            "log_every", "checkpoint_every", "cem_horizon", "cem_candidates", "cem_top", "cem_iters"]
+NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy"]
+CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric"),
+           "latent": ("categorical", "gaussian"), "planner": ("actor", "cem")}
+
+
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    positive = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes", "hidden",
-                "cnn_depth", "horizon", "target_every", "cem_horizon", "cem_candidates", "cem_top", "cem_iters",
-                "eval_every", "eval_episodes", "log_every", "checkpoint_every"]
-    for name in positive:
+    for name in POSITIVE:
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.prefill < args.seq_len:
-        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
+            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
     for name in ["model_lr", "actor_lr", "critic_lr"]:
         if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ["kl_balance", "gamma", "lambda_"]:
+            raise ValueError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+    for name in ["kl_balance", "gamma", "lambda_", "reward_windows"]:
         if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.kl_free < 0 or args.kl_scale < 0 or args.actor_entropy < 0:
-        raise ValueError("--kl-free, --kl-scale and --actor-entropy must be non-negative")
-    if not 0 <= args.reward_windows <= 1:
-        raise ValueError(f"--reward-windows must be in [0, 1], got {args.reward_windows}")
+            raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
+    for name in NON_NEGATIVE:
+        if getattr(args, name) < 0:
+            raise ValueError(f"{flag(name)} must be non-negative, got {getattr(args, name)}")
     if not 0 <= args.actor_unimix < 1:
         raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
-    if args.cem_top > args.cem_candidates:
-        raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates ({args.cem_candidates})")
-    choices = {"latent": ("categorical", "gaussian"), "planner": ("actor", "cem"), "device": ("auto", "cpu", "cuda"),
-               "view": ("full", "egocentric")}
-    for name, allowed in choices.items():
+    if args.prefill < args.seq_len:
+        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
+    for name, allowed in CHOICES.items():
         if getattr(args, name) not in allowed:
-            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
+                             f"got {getattr(args, name)!r}")
+    if args.cem_top > args.cem_candidates:  # the RSSM's own constraints
+        raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates "
+                         f"({args.cem_candidates})")
     if args.env_id not in gym.registry:
         raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
                          f"InvertedPendulum-v5 or Pendulum-v1")
@@ -184,16 +193,18 @@ RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_ever
 
 
 def check_resume(args):
-    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
         saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
-    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    now = dataclasses.asdict(args)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
     if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- networks ---------------------------------------
@@ -245,8 +256,8 @@ class Decoder(nn.Module):
             c, h, w = obs_shape
             self.grid = (2 * depth, (h + 1) // 2, (w + 1) // 2)
             self.net = nn.Sequential(
-                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid),  # (N, 2d, H/2, W/2)
-                nn.ELU(),
+                nn.Linear(feat_dim, int(np.prod(self.grid))),
+                nn.Unflatten(-1, self.grid), nn.ELU(),  # (N, 2d, H/2, W/2)
                 nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),  # (N, d, H, W)
                 nn.Conv2d(depth, c, 3, 1, 1))  # (N, c, H, W)
         else:
@@ -553,19 +564,26 @@ class Dreamer(nn.Module):
         return metrics
 
     def initial_state(self, device):
+        """The acting state (h, z, a_{t-1}) before an episode's first observation."""
         h, z = self.wm.rssm.initial(1, device)
         return h, z, torch.zeros(1, self.act_dim, device=device)
+
+    def with_action(self, state, action):
+        """The acting state after executing `action` (1, A) instead of the chosen one."""
+        return (*state[:2], action)
 
     @torch.no_grad()
     def act(self, obs, state, explore):
         """Update the belief with a real observation (1, ...) and choose an action (1, A) in [-1, 1]
-        or one-hot."""
+        or one-hot. Returns the action and the state (h_t, z_t, a_t)."""
         h, z, prev_action = state
         h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
-        if self.args.planner == "cem":
-            return self.cem(h, z, explore), (h, z)
         feat = torch.cat([h, z], -1)
-        return (self.actor.dist(feat).sample() if explore else self.actor.mode(feat)), (h, z)
+        if self.args.planner == "cem":
+            action = self.cem(h, z, explore)
+        else:
+            action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        return action, (h, z, action)
 
     @torch.no_grad()
     def cem(self, h, z, explore):
@@ -677,9 +695,9 @@ def evaluate(agent, env, episodes, device, seed):
         obs, info = env.reset(seed=seed + i)
         state, total, done = agent.initial_state(device), 0.0, False
         while not done:
-            action, (h, z) = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+            action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
             obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-            state, total, done = (h, z, action), total + r, terminated or truncated
+            total, done = total + r, terminated or truncated
         returns.append(total)
         successes.append(float(info.get("success", False)))
     return float(np.mean(returns)), float(np.mean(successes))
@@ -697,8 +715,7 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
     state = agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
-            action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-            state = (h, z, action)
+            action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
         else:
             action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
         obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
@@ -794,10 +811,10 @@ def main(args):
     final = {}
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
-        action, (h, z) = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
-        if replay.size < args.prefill:  # random prefill (the belief is still updated)
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
+        if replay.size < args.prefill:  # random prefill (the state holds the executed action)
             action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
-        state = (h, z, action)
+            state = agent.with_action(state, action)
         obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
         ep_return += reward
@@ -850,14 +867,13 @@ def parse_args(argv=None):
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        flag = "--" + field.name.rstrip("_").replace("_", "-")
         if field.type is bool or field.type == "bool":
-            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default,
-                                help=help_)
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                                action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            parser.add_argument(flag, dest=field.name, type=kind, default=field.default, help=help_,
-                                metavar=kind.__name__.upper())
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -80,6 +80,11 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
 @dataclass
 class Args:
     env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
@@ -129,37 +134,40 @@ class Args:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
+POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
+            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
+            "log_every", "checkpoint_every", "n_layer", "n_head", "imag_starts"]
+NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]
+CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}
+
+
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    positive = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "n_layer", "n_head", "stoch",
-                "classes", "hidden", "cnn_depth", "imag_starts", "horizon", "target_every", "eval_every",
-                "eval_episodes", "log_every", "checkpoint_every"]
-    for name in positive:
+    for name in POSITIVE:
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.prefill < args.seq_len:
-        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
-    if args.horizon > args.seq_len - 1:
-        raise ValueError(f"--horizon ({args.horizon}) must be below --seq-len ({args.seq_len}): imagined steps "
-                         f"use the positions the transformer was trained on")
-    if args.deter % args.n_head:
-        raise ValueError(f"--deter ({args.deter}) must be divisible by --n-head ({args.n_head})")
+            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
     for name in ["model_lr", "actor_lr", "critic_lr"]:
         if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ["kl_balance", "gamma", "lambda_"]:
+            raise ValueError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+    for name in ["kl_balance", "gamma", "lambda_", "reward_windows"]:
         if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.rstrip('_').replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]:
+            raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
+    for name in NON_NEGATIVE:
         if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(args, name)}")
+            raise ValueError(f"{flag(name)} must be non-negative, got {getattr(args, name)}")
     if not 0 <= args.actor_unimix < 1:
         raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
-    if not 0 <= args.reward_windows <= 1:
-        raise ValueError(f"--reward-windows must be in [0, 1], got {args.reward_windows}")
-    for name, allowed in {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}.items():
+    if args.prefill < args.seq_len:
+        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
+    for name, allowed in CHOICES.items():
         if getattr(args, name) not in allowed:
-            raise ValueError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
+                             f"got {getattr(args, name)!r}")
+    if args.horizon > args.seq_len - 1:  # the TSSM's own constraints
+        raise ValueError(f"--horizon ({args.horizon}) must be below --seq-len ({args.seq_len}): "
+                         f"imagined steps use the positions the transformer was trained on")
+    if args.deter % args.n_head:
+        raise ValueError(f"--deter ({args.deter}) must be divisible by --n-head ({args.n_head})")
     if args.env_id not in gym.registry:
         raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
                          f"InvertedPendulum-v5 or Pendulum-v1")
@@ -176,16 +184,18 @@ RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_ever
 
 
 def check_resume(args):
-    """Raise ValueError unless --resume names a readable checkpoint trained with the same settings."""
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
         saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # a truncated, foreign or non-checkpoint file: one clear error, whatever torch says
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
-    differ = [f"--{k.rstrip('_').replace('_', '-')} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and saved.get(k) != v]
+    now = dataclasses.asdict(args)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
     if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- networks ---------------------------------------
@@ -226,7 +236,9 @@ class Encoder(nn.Module):
 
 class Decoder(nn.Module):
     """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed
-    conv up, one conv (in [0, 1] units); vectors: an MLP."""
+    conv up, one conv (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is
+    hard for a deep stack of transposed convolutions; the linear layer puts features on the grid
+    directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -235,7 +247,8 @@ class Decoder(nn.Module):
             c, h, w = obs_shape
             self.grid = (2 * depth, (h + 1) // 2, (w + 1) // 2)
             self.net = nn.Sequential(
-                nn.Linear(feat_dim, int(np.prod(self.grid))), nn.Unflatten(-1, self.grid), nn.ELU(),
+                nn.Linear(feat_dim, int(np.prod(self.grid))),
+                nn.Unflatten(-1, self.grid), nn.ELU(),  # (N, 2d, H/2, W/2)
                 nn.ConvTranspose2d(2 * depth, depth, 4, 2, 1), nn.ELU(),  # (N, d, H, W)
                 nn.Conv2d(depth, c, 3, 1, 1))  # (N, c, H, W)
         else:
@@ -411,7 +424,9 @@ def lambda_return(rewards, values, discounts, lambda_):
     (DreamerV2's code shifts instead: reward[:-1], disc[:-1], target[1:]).
 
     rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
-    .. s_H. Returns (H, ...)."""
+    .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
+    discounted return bootstrapped with v_H.
+    """
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
     returns, R = [], values[-1]
     for t in reversed(range(rewards.shape[0])):
@@ -593,6 +608,12 @@ class TransDreamer(nn.Module):
     def initial_state(self, device):
         """The acting state: the episode's real [z_s, a_s] so far (1, n, z_dim + A) (none yet)."""
         return torch.zeros(1, 0, self.wm.tssm.z_dim + self.act_dim, device=device)
+
+    def with_action(self, state, action):
+        """The acting state after executing `action` (1, A) instead of the chosen one."""
+        state = state.clone()
+        state[:, -1, -self.act_dim:] = action
+        return state
 
     @torch.no_grad()
     def act(self, obs, history, explore):
@@ -807,9 +828,9 @@ def main(args):
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
         action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
-        if replay.size < args.prefill:  # random prefill (the history holds the executed action)
+        if replay.size < args.prefill:  # random prefill (the state holds the executed action)
             action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
-            state[:, -1, -act_dim:] = action
+            state = agent.with_action(state, action)
         obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
         ep_return += reward
@@ -862,14 +883,13 @@ def parse_args(argv=None):
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        flag = "--" + field.name.rstrip("_").replace("_", "-")
         if field.type is bool or field.type == "bool":
-            parser.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=field.default,
-                                help=help_)
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                                action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            parser.add_argument(flag, dest=field.name, type=kind, default=field.default, help=help_,
-                                metavar=kind.__name__.upper())
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, metavar=kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

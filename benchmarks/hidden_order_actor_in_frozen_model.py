@@ -80,11 +80,11 @@ def real_success(agent, env, explore, episodes=30):
         obs, _ = env.reset(seed=10_000 + episode)
         state, done = agent.initial_state("cpu"), False
         while not done:
-            action, (h, z) = agent.act(torch.as_tensor(obs)[None], state, explore=explore)
+            action, state = agent.act(torch.as_tensor(obs)[None], state, explore=explore)
+            h, z, _ = state
             good = approach_labels(obs[None])[0]
             if good.any():
                 approach.append(good[agent.actor.mode(torch.cat([h, z], -1)).argmax().item()])
-            state = (h, z, action)
             obs, _, terminated, truncated, info = env.step(int(action.argmax()))
             done = terminated or truncated
         successes += info["success"]

@@ -84,12 +84,7 @@ def probe(algo, path, episodes=100):
                 action = move_towards(u, target_cell)
             with torch.no_grad():
                 _, state = agent.act(torch.as_tensor(obs)[None], memory, explore=False)
-            one_hot = torch.nn.functional.one_hot(torch.tensor([action]), A).float()
-            if algo == "dreamer":
-                memory = (*state, one_hot)
-            else:
-                state[:, -1, -A:] = one_hot
-                memory = state
+            memory = agent.with_action(state, torch.nn.functional.one_hot(torch.tensor([action]), A).float())
             row, col = u.agent_cell[0] + envs.MOVES[action][0], u.agent_cell[1] + envs.MOVES[action][1]
             ball = next((b for b in range(u.num_balls) if u.visible[b] and u.ball_cells[b] == (row, col)), None)
             if ball is not None:

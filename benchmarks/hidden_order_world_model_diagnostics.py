@@ -91,8 +91,7 @@ def main(algo, path, windows=200, episodes=50):
             memory, done, start = agent.initial_state("cpu"), False, tuple(env.unwrapped.agent_cell)
             while not done:
                 with torch.no_grad():
-                    action, memory_out = agent.act(torch.as_tensor(obs)[None], memory, explore=explore)
-                memory = (*memory_out, action) if algo == "dreamer" else memory_out  # dreamer's state is (h, z, a)
+                    action, memory = agent.act(torch.as_tensor(obs)[None], memory, explore=explore)
                 before = env.unwrapped.agent_cell
                 obs, r, terminated, truncated, info = env.step(module.to_env_action(action, env.action_space))
                 still, steps, done = still + (env.unwrapped.agent_cell == before), steps + 1, terminated or truncated

@@ -115,13 +115,21 @@ def policy_returns(env, policy, episodes, seed=10_000):
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+REFERENCES = os.path.join(DOCS, "envs", "hidden_order_references.csv")
+
+
 def references(task, episodes=500):
     """{name: (mean return, success)} of the policies an agent is compared with: random actions, and on
-    HiddenOrderBalls the scripted experts without and with memory (envs.hidden_order_expert)."""
+    HiddenOrderBalls the scripted experts without and with memory (envs.hidden_order_expert). HiddenOrderBalls
+    values come from docs/envs/hidden_order_references.csv when `references` has written it."""
     import envs
 
     flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
     kwargs = {"num_balls": int(flags["--num-balls"])} if "--num-balls" in flags else {}
+    if kwargs and os.path.isfile(REFERENCES):
+        rows = [r for r in csv.DictReader(open(REFERENCES)) if int(r["balls"]) == kwargs["num_balls"]]
+        if rows:
+            return {r["policy"]: (float(r["mean_return"]), float(r["success"])) for r in rows}
     env = envs.make_env(flags["--env-id"], seed=0, **kwargs)
     out = {"random policy": policy_returns(env, lambda obs: env.action_space.sample(), episodes)}
     if kwargs:
@@ -131,15 +139,24 @@ def references(task, episodes=500):
 
 
 def print_references():
-    """The reference table of docs/envs.md: 500 episodes each, 2, 3 and 4 balls."""
-    TASKS["balls4"] = TASKS["balls2"][:3] + ["4"] + TASKS["balls2"][4:]
+    """The reference table of docs/envs.md (500 episodes each, 2, 3 and 4 balls), also written to
+    docs/envs/hidden_order_references.csv for `plot`."""
+    if os.path.isfile(REFERENCES):
+        os.remove(REFERENCES)  # measure afresh
+    rows = []
     print("| balls | random policy | expert without memory | expert with memory |")
     print("| --- | --- | --- | --- |")
     for n in (2, 3, 4):
+        TASKS[f"balls{n}"] = TASKS["balls2"][:3] + [str(n)] + TASKS["balls2"][4:]
         ref = references(f"balls{n}")
+        rows += [(n, name, round(ret, 3), round(success, 3)) for name, (ret, success) in ref.items()]
         cells = " | ".join(f"{ret:.2f} / {success:.2f}" for ret, success in ref.values())
         print(f"| {n} | {cells} |")
     print("(mean return / success rate over 500 episodes, seeds 10000-10499)")
+    with open(REFERENCES, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["balls", "policy", "mean_return", "success"])
+        writer.writerows(rows)
 
 
 def load_runs(task, tag=""):

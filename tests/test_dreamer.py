@@ -316,8 +316,8 @@ def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
 def test_cem_planner_acts_with_the_right_shape(env_id):
     agent, batch = _agent_and_batch(env_id, planner="cem", cem_candidates=16, cem_top=4, cem_iters=2,
                                     cem_horizon=4)
-    action, (h, z) = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=False)
-    assert action.shape == (1, agent.act_dim)
+    action, (h, z, executed) = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=False)
+    assert action.shape == (1, agent.act_dim) and executed is action  # the state carries a_t
     if agent.discrete:
         assert action.sum() == 1 and set(action.unique().tolist()) <= {0.0, 1.0}
     else:
