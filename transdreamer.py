@@ -8,8 +8,7 @@ against: changchencc/TransDreamer (`model/modules_transformer.py`, `model/transd
 defaults: docs/transdreamer.md.
 
 Implementation details:
- 1. Replay as in dreamer.py: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T
-    steps.
+ 1. Replay as in dreamer.py: rows (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps.
  2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)): no recurrent state enters it, so all T
     posteriors of a window are computed at once; z is `stoch` categoricals of `classes` classes,
     straight-through.
@@ -17,8 +16,7 @@ Implementation details:
     positions) whose output at t is h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is
     masked to steps <= t of the same episode; at an episode start h_t = 0, as the RSSM resets. All T
     steps train in parallel.
- 4. Heads on the features [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation
-    (Bernoulli).
+ 4. Heads on [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation (Bernoulli).
  5. Loss: the TSSM negative ELBO, recon + eta_r reward + eta_c continuation NLL + kl_scale *
     balanced KL(q(z_t | x_t) || p(z_t | h_t)), balance 0.8, averaged over the window; KL scale 0.1,
     no free nats (the reference's).
@@ -45,13 +43,11 @@ Deviations from the paper and the reference code:
  - h is the last block's output (the reference concatenates every block's); learned positions
    instead of sinusoidal ones; loss terms averaged over time (the reference sums them and divides by
    15).
- - Every loss trains on every step of the window, step 0 (h = 0) included (the reference: steps 1 ..
-   T-1).
+ - Every loss trains on every step, step 0 (h = 0) included (the reference: steps 1 .. T-1).
  - K random starts (b, t) each with its own history and t <= T - 1 - H, imagined 15 steps (the
    reference: one random t shared by the batch, imagined to the window's end, 37-49 steps); a
    key-value cache instead of recomputing the window at every imagined step.
- - Entropy bonus 3e-2 (DreamerV2: 1e-3 for Atari) and DreamerV3's unimix, as in dreamer.py.
- - Return indexing as in dreamer.py (DreamerV3's), AdamW's weight decay as in dreamer.py.
+ - As in dreamer.py: entropy bonus 3e-2 with unimix, DreamerV3's return indexing, AdamW's decay.
 """
 
 import argparse
