@@ -2,8 +2,9 @@
 
     python benchmarks/transdreamer_speed.py [--repeats 10] [--threads 0]
 
-Both models at the default laptop sizes (width 128, 16 x 16 latents, HiddenOrderBalls-v0 16x16 frames, windows
-16 x 32, horizon 15, K = 256 imagination starts for TransDreamer, all B*T = 512 starts for Dreamer). Prints
+Both models at the default laptop sizes (width 128, 16 x 16 latents, HiddenOrderBalls-v0 with 2 balls and 14x14
+egocentric frames, windows 16 x 32, horizon 15, K = 256 imagination starts for TransDreamer, all B*T = 512 starts
+for Dreamer). Prints
 milliseconds per world-model update (forward, backward, optimizer step) and per imagination rollout (no
 gradient), with the cache/recompute ratio measured in the same run.
 """
@@ -23,7 +24,8 @@ import transdreamer  # noqa: E402
 
 
 def fill_replay(module, args, steps=2000):
-    env = envs.make_env("HiddenOrderBalls-v0", seed=0, num_balls=2)
+    """A replay of `steps` random steps in the environment the script's defaults train on."""
+    env = envs.make_env(args.env_id, seed=0, **module.env_kwargs(args))
     replay = module.Replay(2 * steps + 2, env.observation_space.shape, np.uint8, 4)
     obs, _ = env.reset(seed=0)
     replay.add(obs, np.zeros(4), 0.0, 1.0, 1.0)
@@ -57,8 +59,9 @@ def main():
     for name, module, cls in (("Dreamer (RSSM)", dreamer, dreamer.Dreamer),
                               ("TransDreamer (TSSM)", transdreamer, transdreamer.TransDreamer)):
         torch.manual_seed(0)
-        args = module.Args()
-        agent = cls((3, 16, 16), 4, True, args)
+        args = module.parse_args([])
+        shape = envs.make_env(args.env_id, seed=0, **module.env_kwargs(args)).observation_space.shape
+        agent = cls(shape, 4, True, args)
         batch = fill_replay(module, args).sample(args.batch_size, args.seq_len, rng, "cpu")
 
         def wm_update():
