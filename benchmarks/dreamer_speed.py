@@ -3,9 +3,10 @@
     python benchmarks/dreamer_speed.py [--repeats 10] [--threads 0] [--profile]
 
 dreamer.py's defaults (HiddenOrderBalls-v0 with 2 balls, 14x14 egocentric frames, GRU 128, 16 x 16 latents,
-windows 16 x 32, imagination from all 512 posterior states for 15 steps) on a replay of 2,000 random steps.
-Prints milliseconds per world-model update (loss, backward, optimizer step), per behaviour update (imagination, actor and critic
-losses and steps), per whole `agent.update` and per `agent.act` call, and the process's peak resident memory.
+windows 16 x 32, imagination from all 512 posterior states for 15 steps) on a replay of 2,000 random steps. Prints
+milliseconds per world-model update (loss, backward, optimizer step), per behaviour update (imagination, actor and
+critic losses and steps), per whole `agent.update` and per `agent.act` call, and the process's peak resident
+memory.
 `--profile` also prints the 15 most expensive functions of 5 whole updates (cProfile).
 """
 
