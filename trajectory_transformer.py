@@ -28,33 +28,38 @@ Implementation details:
  6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context`
     transitions. Training windows are `context + horizon` transitions, so a plan never runs past the
     positions it learned.
- 7. Decoding is batched over beams with a key-value cache: each new token costs one position, not a
-    recompute.
-    - `beam_search` (imitation, goal reaching): keep the `beam_width` most likely sequences, token
-      by token; `--decode sample` instead samples the action tokens after the inverse top-p cut (for
-      goal reaching from data that are half random walks, where the most likely action is wrong
-      often enough to trap a deterministic policy).
+ 7. Decoding is batched over beams with a key-value cache (`Cache`) written in place: each new
+    token costs one position, the real context is stored once for all beams, expanding beams copies
+    nothing, and beam selection gathers the survivors' keys once per step.
+    - `beam_search` (imitation, goal reaching): the likelihood beam search of the paper over the
+      planned trajectory (`--horizon` transitions: actions, rewards and states, the unseen value
+      tokens skipped), keeping the `beam_width` most likely sequences token by token; the first
+      action of the best is executed and the search redone every step. `--decode sample` instead
+      samples the action tokens after the inverse top-p cut (for goal reaching from data that are
+      half random walks, where the most likely action is wrong often enough to trap a
+      deterministic policy).
     - goal reaching: the goal's state tokens (own embedding and positions) are placed before the
       trajectory.
     - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample
       the action tokens after an inverse top-p cut (drop the least likely bins holding 60% of the
       mass), take reward and value as expectations over their predicted bins, rank beams by
       sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The first
-      action of the best beam is executed and the plan is redone every step; near the episode's end
-      the plan stops there (horizon min(H, T - t), as the SPLT authors' planners).
+      action of the best beam is executed and the plan is redone every step.
+    - Near the episode's end every plan stops there (horizon min(H, T - t), as the SPLT authors'
+      planners).
 
 Deviations from the paper and the reference code:
  - A loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping
    the input during planning (6); a key-value cache (7) where the reference recomputes the whole
    prefix for every token.
+ - Imitation's trajectory likelihood counts the reward tokens (the model learned them) and skips the
+   value tokens, which no query sees (the paper's imitation sequences hold states and actions only).
  - The value placeholder of context transitions is the bin of 0 (the model never attends to it
    either way).
  - `--termination-penalty` is added to the last reward of a terminal episode, default 0 (the
    reference replaces that reward with the penalty, -100 on D4RL).
  - Quantile bins share the rare crash reward of the car data with the slowest driving (bin 0 decodes
    to -49.6 where the crash pays -99): the planner sees a blurred penalty.
- - Imitation and goal reaching search only the current action's tokens (the paper: the planned
-   trajectory); with 1-d actions `--decode beam` is then the most likely action.
 Docs and results: docs/trajectory_transformer.md.
 """
 
@@ -307,17 +312,18 @@ class SelfAttention(nn.Module):
         self.n_head, self.dropout = n_head, dropout
         self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
 
-    def forward(self, x, allowed, past=None):
-        """x (B, L, C); allowed (L, S) bool, S = past keys + L; past: (k, v) each (B, nh, S - L,
-        hs)."""
+    def forward(self, x, allowed, cache=None, layer=0):
+        """x (B, L, C); allowed (L, S) bool over the S keys: x's own without a cache, else the
+        cache's keys followed by x's (which are written into the cache)."""
         B, L, C = x.shape
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2)
                    for t in self.qkv(x).split(C, 2))
-        if past is not None:
-            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)  # (B, nh, S, hs)
-        dropout = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
+        if cache is None:
+            dropout = self.dropout if self.training else 0.0
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
+        else:
+            y = cache.attend(layer, q, k, v, allowed)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C))
 
 
 class Block(nn.Module):
@@ -328,23 +334,22 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(),
                                  nn.Linear(4 * n_embd, n_embd), nn.Dropout(dropout))
 
-    def forward(self, x, allowed, past=None):
-        a, present = self.attn(self.ln_1(x), allowed, past)
-        x = x + a
-        return x + self.mlp(self.ln_2(x)), present
+    def forward(self, x, allowed, cache=None, layer=0):
+        x = x + self.attn(self.ln_1(x), allowed, cache, layer)
+        return x + self.mlp(self.ln_2(x))
 
 
 class GPT(nn.Module):
     """Tokens of D-dimensional transitions in, for each position the bins of the *next* token out.
 
-    `forward(bins, start, cache)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory
-    positions start .. start+L-1, plus an optional cache of earlier keys and values, and returns
-    logits (B, L, n_bins) and the new cache. The cache may begin with a goal prefix (`encode_goal`)
-    that every token attends to."""
+    `forward(bins, start, cache, goal)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory
+    positions start .. start+L-1 and returns logits (B, L, n_bins). With a `Cache` the new tokens
+    attend to its keys and are added to it; a goal's tokens (B, G) go in front of the trajectory,
+    either as `goal` or written into the cache first (`encode_goal`)."""
 
     def __init__(self, D, n_bins, block_size, n_layer, n_head, n_embd, dropout, goal_dim=0):
         super().__init__()
-        self.D, self.n_bins, self.block_size = D, n_bins, block_size
+        self.D, self.n_bins, self.block_size, self.n_head = D, n_bins, block_size, n_head
         self.tok = nn.Embedding(D * n_bins, n_embd)  # token id = bin + d * n_bins
         self.pos = nn.Parameter(torch.zeros(block_size, n_embd))  # learned positions, zero init
         if goal_dim:
@@ -363,44 +368,117 @@ class GPT(nn.Module):
             if isinstance(m, nn.Linear) and m.bias is not None:
                 nn.init.zeros_(m.bias)
 
-    def _run(self, x, key_pos, query_pos, cache):
-        """x (B, L, C) at query_pos; key_pos (S,) the positions of all keys (-1: goal prefix, always
-        visible)."""
+    def _run(self, x, pos, cache):
+        """x (B, L, C) at positions pos (L,) (-1: a goal token, visible to every query)."""
         D = self.D
+        key_pos = pos if cache is None else torch.cat([cache.positions(), pos])
         visible = (key_pos < 0) | (key_pos % D != D - 1)  # as the reference: no value is a key
-        causal = (key_pos[None, :] <= query_pos[:, None]) | (key_pos[None, :] < 0)
+        causal = (key_pos[None, :] <= pos[:, None]) | (key_pos[None, :] < 0)
         allowed = visible[None, :] & causal
         x = self.drop(x)
-        layers = []
         for i, block in enumerate(self.blocks):
-            x, present = block(x, allowed, None if cache is None else cache["kv"][i])
-            layers.append(present)
-        return x, {"kv": layers, "pos": key_pos}
+            x = block(x, allowed, cache, i)
+        if cache is not None:
+            cache.advance(pos)
+        return x
 
-    def encode_goal(self, goal_bins):
-        """Start a cache with the goal's tokens (B, G) in front of the trajectory."""
+    def _goal(self, goal_bins):
         G = goal_bins.shape[1]
         ids = goal_bins + torch.arange(G, device=goal_bins.device) * self.n_bins
-        x = self.goal_tok(ids) + self.goal_pos
-        pos = torch.full((G,), -1, device=goal_bins.device)
-        return self._run(x, pos, pos, None)[1]
+        return self.goal_tok(ids) + self.goal_pos, torch.full((G,), -1, device=goal_bins.device)
 
-    def forward(self, bins, start=0, cache=None):
+    def encode_goal(self, goal_bins, cache):
+        """Write the goal's tokens (B, G) into an empty cache, in front of the trajectory."""
+        self._run(*self._goal(goal_bins), cache)
+
+    def forward(self, bins, start=0, cache=None, goal=None):
         B, L = bins.shape
         if start + L > self.block_size:
             raise ValueError(f"{start + L} tokens exceed the block size {self.block_size}")
-        query_pos = torch.arange(start, start + L, device=bins.device)
+        pos = torch.arange(start, start + L, device=bins.device)
         x = self.tok(token_ids(bins, start, self.D, self.n_bins)) + self.pos[start:start + L]
-        key_pos = query_pos if cache is None else torch.cat([cache["pos"], query_pos])
-        h, cache = self._run(x, key_pos, query_pos, cache)
-        h = self.ln_f(h)
-        heads = self.head[(query_pos + 1) % self.D]  # (L, C, n_bins): the next token's dimension
-        return torch.einsum("blc,lcn->bln", h, heads), cache
+        if goal is not None:
+            goal_x, goal_pos = self._goal(goal)
+            x, pos = torch.cat([goal_x, x], 1), torch.cat([goal_pos, pos])
+        h = self.ln_f(self._run(x, pos, cache)[:, -L:])
+        heads = self.head[(pos[-L:] + 1) % self.D]  # (L, C, n_bins): the next token's dimension
+        return torch.einsum("blc,lcn->bln", h, heads)
 
 
-def reorder_cache(cache, index):
-    """Keep the beams `index` (a beam search step): select rows of every cached key and value."""
-    return {"kv": [(k[index], v[index]) for k, v in cache["kv"]], "pos": cache["pos"]}
+class Cache:
+    """Keys and values for decoding, in preallocated buffers written in place (no copy per token).
+
+    The rows live in levels: level j holds per layer keys and values (R_j, heads, length, head size)
+    and query row b reads its row b % R_j. The real context is one level of one row that every beam
+    shares, and expanding beams is a new level over their parents, so neither is copied per beam;
+    `keep` (beam selection) gathers the surviving rows' keys into one level, the only copy."""
+
+    def __init__(self, model, rows, room):
+        self.model, self.levels, self.next = model, [], 0  # next: the next trajectory position
+        self.spare = None  # the level `keep` replaced, reused by the next `keep`
+        self.push(rows, room)
+
+    def push(self, rows, room):
+        """A new level of `rows` rows (a multiple of the level below's) with room for `room`
+        tokens."""
+        m = self.model
+        C, device = m.pos.shape[1], m.pos.device
+        kv = torch.empty(len(m.blocks), 2, rows, m.n_head, room, C // m.n_head, device=device)
+        self.levels.append({"kv": kv, "pos": torch.empty(room, dtype=torch.long, device=device),
+                            "n": 0})
+
+    def positions(self):
+        return torch.cat([level["pos"][:level["n"]] for level in self.levels])
+
+    def attend(self, layer, q, k, v, allowed):
+        """Write k, v (B, nh, L, hs) into the top level, then softmax(q K^T / sqrt(hs)) V over the
+        allowed keys of every level."""
+        top, (B, nh, L, hs) = self.levels[-1], q.shape
+        n = top["n"]
+        if n + L > top["kv"].shape[4]:
+            raise ValueError(f"cache level full: {n} + {L} tokens, room for {top['kv'].shape[4]}")
+        top["kv"][layer, 0, :, :, n:n + L], top["kv"][layer, 1, :, :, n:n + L] = k, v
+        parts = [level["kv"][layer, :, :, :, :level["n"] + (L if level is top else 0)]
+                 for level in self.levels]  # (2, R, nh, S_j, hs) each
+        scores = []
+        for p in parts:  # query row m * R + r reads row r of a level of R rows
+            R = p.shape[1]
+            scores.append(torch.einsum("mrhld,rhsd->mrhls", q.view(B // R, R, nh, L, hs), p[0])
+                          .reshape(B, nh, L, -1))
+        scores = torch.cat(scores, -1)
+        w = (scores / math.sqrt(hs)).masked_fill(~allowed, float("-inf")).softmax(-1)
+        out = 0
+        for piece, p in zip(w.split([p.shape[3] for p in parts], -1), parts):
+            R = p.shape[1]
+            out = out + torch.einsum("mrhls,rhsd->mrhld", piece.reshape(B // R, R, nh, L, -1),
+                                     p[1]).reshape(B, nh, L, hs)
+        return out
+
+    def advance(self, pos):
+        top = self.levels[-1]
+        top["pos"][top["n"]:top["n"] + len(pos)] = pos
+        top["n"] += len(pos)
+        self.next = max(self.next, int(pos[-1]) + 1)
+
+    def keep(self, index, room):
+        """Beam selection: the query rows `index` become one level above the shared first level,
+        each row's keys gathered from its ancestors, with room for `room` more tokens."""
+        first, rest = self.levels[0], self.levels[1:]
+        used = sum(level["n"] for level in rest)
+        spare, self.spare, self.levels = self.spare, rest[0] if rest else None, [first]
+        fits = spare is not None and spare["kv"].shape[2] == len(index)
+        if fits and spare["kv"].shape[4] >= used + room:
+            spare["n"] = 0  # write into the level before last: fresh pages would cost page faults
+            self.levels.append(spare)
+        else:
+            self.push(len(index), used + room)
+        new = self.levels[-1]
+        for level in rest:
+            rows, n, at = index % level["kv"].shape[2], level["n"], new["n"]
+            torch.index_select(level["kv"][:, :, :, :, :n], 2, rows,  # out=: one copy, no temporary
+                               out=new["kv"][:, :, :, :, at:at + n])
+            new["pos"][at:at + n] = level["pos"][:n]
+            new["n"] += n
 
 
 def tt_loss(logits, targets, mask, weights):
@@ -437,21 +515,27 @@ def episode_length(env):
 
 
 @torch.no_grad()
-def beam_search(step, logits, cache, n_tokens, beam_width):
+def beam_search(step, logits, cache, n_tokens, beam_width, placeholders=()):
     """Likelihood beam search: the `beam_width` most likely continuations of `n_tokens` tokens.
 
-    `step(tokens (B,), cache) -> (logits (B, n_bins), cache)` feeds one token per beam; `logits` (1,
-    n_bins) is the prediction for the first new token and `cache` holds the prefix for one beam.
+    `step(tokens (B,), cache) -> logits (B, n_bins)` feeds one token per beam; `logits` (1, n_bins)
+    is the prediction for the first new token and `cache` holds the prefix. Tokens at the offsets
+    `placeholders` (value tokens: no query sees them) are fed as bin 0, unscored and unbranched.
     Returns tokens (beams, n_tokens) sorted by log-likelihood, and those log-likelihoods."""
     logp_sum = torch.zeros(1, device=logits.device)
     seqs = torch.zeros(1, 0, dtype=torch.long, device=logits.device)
     for i in range(n_tokens):
-        candidates = logp_sum[:, None] + logits.log_softmax(-1)  # (beams, n_bins)
-        logp_sum, flat = candidates.flatten().topk(min(beam_width, candidates.numel()))
-        parent, token = flat // candidates.shape[1], flat % candidates.shape[1]
-        seqs = torch.cat([seqs[parent], token[:, None]], 1)
+        if i in placeholders:
+            token = torch.zeros(len(seqs), dtype=torch.long, device=logits.device)
+        else:
+            candidates = logp_sum[:, None] + logits.log_softmax(-1)  # (beams, n_bins)
+            logp_sum, flat = candidates.flatten().topk(min(beam_width, candidates.numel()))
+            parent, token = flat // candidates.shape[1], flat % candidates.shape[1]
+            seqs = seqs[parent]
+            cache.keep(parent, n_tokens - i)
+        seqs = torch.cat([seqs, token[:, None]], 1)
         if i < n_tokens - 1:
-            logits, cache = step(token, reorder_cache(cache, parent))
+            logits = step(token, cache)
     return seqs, logp_sum
 
 
@@ -464,21 +548,19 @@ class Planner:
         self.value_bin0 = int(disc.encode(np.zeros(1), dims=[self.D - 1])[0])  # context V stand-in
 
     def step(self, tokens, cache):
-        """Feed one new token per row; its position is the cache's last position + 1."""
-        logits, cache = self.model(tokens[:, None], start=int(cache["pos"].max()) + 1, cache=cache)
-        return logits[:, -1], cache
+        """Feed one new token per row at the cache's next position."""
+        return self.model(tokens[:, None], cache.next, cache)[:, -1]
 
     def prefix(self, context, obs, goal=None):
-        """Run the real context (earlier transitions as bins) and the current state; returns
-        (logits, cache)."""
+        """Run the goal, the real context (earlier transitions as bins) and the current state into a
+        one-row cache; returns (logits of the next token (1, n_bins), cache)."""
         bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
         x = torch.as_tensor(bins, device=self.device)[None]
-        cache = None
+        cache = Cache(self.model, 1, x.shape[1] + (0 if goal is None else len(goal)))
         if goal is not None:
             goal_bins = self.disc.encode(goal, dims=range(len(goal)))
-            cache = self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device)[None])
-        logits, cache = self.model(x, start=0, cache=cache)
-        return logits[:, -1], cache
+            self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device)[None], cache)
+        return self.model(x, 0, cache)[:, -1], cache
 
     def context_entry(self, obs, action, reward):
         """The bins of a real transition for the context (its value token is a placeholder the model
@@ -490,20 +572,23 @@ class Planner:
                                self.disc.encode(action, dims=act_dims), rv, [self.value_bin0]])
 
     @torch.no_grad()
-    def imitate(self, context, obs, goal=None):
-        """Imitation / goal reaching: the most likely action tokens after the prefix (`--decode
-        beam`), or action tokens sampled one by one after the inverse top-p cut (`--decode
-        sample`)."""
+    def imitate(self, context, obs, goal=None, horizon=None):
+        """Imitation / goal reaching: the first action of the most likely trajectory of `horizon`
+        transitions (default --horizon) after the prefix, by beam search over its action, reward
+        and state tokens (`--decode beam`), or action tokens sampled one by one after the inverse
+        top-p cut (`--decode sample`)."""
         logits, cache = self.prefix(context, obs, goal)
-        if self.args.decode == "beam":
-            seqs, _ = beam_search(self.step, logits, cache, self.act_dim, self.args.beam_width)
-            return seqs[0].cpu().numpy()
+        if self.args.decode == "beam":  # a, r, V, s', ..., a, r, V: every token but the last state
+            n = (horizon or self.args.horizon) * self.D - self.obs_dim
+            values = range(self.act_dim + 1, n, self.D)
+            seqs, _ = beam_search(self.step, logits, cache, n, self.args.beam_width, values)
+            return seqs[0, :self.act_dim].cpu().numpy()
         tokens = []
         for i in range(self.act_dim):
             probs = filter_cdf(logits, self.args.cdf_act).softmax(-1)
             tokens.append(torch.multinomial(probs, 1)[:, 0])
             if i < self.act_dim - 1:
-                logits, cache = self.step(tokens[-1], cache)
+                logits = self.step(tokens[-1], cache)
         return torch.cat(tokens).cpu().numpy()
 
     @torch.no_grad()
@@ -513,32 +598,32 @@ class Planner:
         a = self.args
         H = horizon or a.horizon
         logits, cache = self.prefix(context, obs)
-        W = a.beam_width
-        logits, cache = logits.expand(W, -1), reorder_cache(cache, torch.zeros(W, dtype=torch.long))
-        rewards = torch.zeros(W, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
-        actions = torch.zeros(W, 0, dtype=torch.long, device=self.device)
+        rewards = torch.zeros(1, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
+        actions = torch.zeros(1, 0, dtype=torch.long, device=self.device)
         centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32,
                                   device=self.device)  # bin midpoints of r and V
         for t in range(H):
-            index = torch.arange(len(logits), device=self.device).repeat(a.n_expand)  # expand beams
+            beams = len(logits)  # 1 (the prefix) at t = 0, then beam_width
+            index = torch.arange(beams, device=self.device).repeat(a.beam_width * a.n_expand
+                                                                   // beams)
             logits, rewards, actions = logits[index], rewards[index], actions[index]
-            cache = reorder_cache(cache, index)
+            cache.push(len(index), self.act_dim + 2)  # child b extends beam b % beams: no copy
             for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
                 token = torch.multinomial(filter_cdf(logits, a.cdf_act).softmax(-1), 1)[:, 0]
                 actions = torch.cat([actions, token[:, None]], 1)
-                logits, cache = self.step(token, cache)
+                logits = self.step(token, cache)
             expected = []
             for d in range(2):  # reward, value: expectations over the bins; feed the likeliest bin
                 probs = logits.softmax(-1)
                 expected.append(probs @ centers[d])
-                logits, cache = self.step(probs.argmax(-1), cache)
+                logits = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
-            keep = plan_score(rewards, a.gamma).topk(W).indices
+            keep = plan_score(rewards, a.gamma).topk(a.beam_width).indices
             logits, rewards, actions = logits[keep], rewards[keep], actions[keep]
-            cache = reorder_cache(cache, keep)
             if t < H - 1:
+                cache.keep(keep, (H - t) * self.D)  # the survivors' keys, gathered once per step
                 for _ in range(self.obs_dim):  # the next state, greedily
-                    logits, cache = self.step(logits.argmax(-1), cache)
+                    logits = self.step(logits.argmax(-1), cache)
         best = plan_score(rewards, a.gamma).argmax()
         return actions[best, :self.act_dim].cpu().numpy()
 
@@ -579,8 +664,7 @@ def learning_rate(step, args):
 
 def batch_loss(model, bins, mask, goals, weights):
     x, y, m = bins[:, :-1], bins[:, 1:], mask[:, 1:]  # teacher forcing: token i predicts i + 1
-    cache = model.encode_goal(goals) if goals is not None else None
-    logits, _ = model(x, 0, cache)
+    logits = model(x, 0, goal=goals)
     w = weights[torch.arange(1, bins.shape[1], device=bins.device) % model.D]
     return tt_loss(logits, y, m, w)
 
@@ -605,16 +689,14 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
             obs, info = env.reset(seed=10_000 + i)
         context, total, done, t = [], 0.0, False, 0
         while not done:
+            horizon = length and min(args.horizon, length - t)  # plans stop at the episode's end
             if goal_dims is not None:  # goal reaching: the goal leaves the state for the prefix
                 state, goal = np.delete(obs, goal_dims), obs[list(goal_dims)]
-                bins = planner.imitate(context[-args.context:], state, goal)
+                bins = planner.imitate(context[-args.context:], state, goal, horizon)
             else:
                 state = obs
-                if args.task == "offline_rl":  # the plan stops at the episode's end (SPLT authors')
-                    horizon = length and min(args.horizon, length - t)
-                    bins = planner.plan(context[-args.context:], obs, horizon)
-                else:
-                    bins = planner.imitate(context[-args.context:], obs)
+                decode = planner.plan if args.task == "offline_rl" else planner.imitate
+                bins = decode(context[-args.context:], obs, horizon=horizon)
             action = to_env_action(bins, planner.disc, dims, space)
             obs, reward, terminated, truncated, info = env.step(action)
             context.append(planner.context_entry(state, action, reward))

@@ -1,16 +1,21 @@
-"""Trajectory Transformer planning speed at the paper's Hopper-sized settings: key-value cache vs recompute.
+"""Trajectory Transformer planning speed at the paper's Hopper settings, against what the hardware allows.
 
-    python benchmarks/trajectory_transformer_speed.py [--recompute-calls 1] [--cached-calls 3] [--threads 0]
+    python benchmarks/trajectory_transformer_speed.py [--calls 3] [--threads 2] [--profile]
 
 11-d state, 3-d action (16 tokens per transition), the paper's GPT (4 layers, 4 heads, 128-d, 100 bins), beam
-128, expansion 2, horizon 15, 5 context transitions. Weights are untrained (speed does not depend on them);
-the discretizer is fitted on random data. Times `Planner.plan` as shipped (each new token costs one position)
-against the same beam search with the cache replaced by recomputing the whole prefix for every token, the
-reference's way, in the same process, and prints seconds per environment step and the ratio.
+128, expansion 2, horizon 15, 5 context transitions. Weights are untrained (speed does not depend on them); the
+discretizer is fitted on random data. Prints seconds per environment step of `Planner.plan`; the plan's
+arithmetic counted from its schedule (every token of every row: the layers' matrices, attention over the keys it
+sees, the output head); this machine's fp32 matmul rate and memory read rate, measured in the same run; the
+compute bound (arithmetic / matmul rate) and the plan's ratio to it; and the bytes of cached keys and values
+that attention reads (one query per row reads every key of its row once: bound by memory, not arithmetic).
+`--profile` adds the 12 most expensive functions of one plan (cProfile).
 """
 
 import argparse
+import cProfile
 import os
+import pstats
 import sys
 import time
 
@@ -20,42 +25,53 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import trajectory_transformer as tt  # noqa: E402
 
-_reorder = tt.reorder_cache
+AUTHORS_SECONDS = 119  # the authors' beam_plan at these settings, one thread of this CPU (their code, not shipped)
 
 
-def reorder_with_tokens(cache, index):
-    """reorder_cache that also carries the token history the recomputing planner needs."""
-    out = _reorder(cache, index)
-    if "tokens" in cache:
-        out["tokens"] = cache["tokens"][index]
-    return out
+def plan_cost(args, obs_dim, act_dim):
+    """(FLOPs, bytes of keys and values read) of one Planner.plan, from its schedule of token steps."""
+    D, C, W, E = obs_dim + act_dim + 2, args.n_embd, args.beam_width, args.n_expand
+    per_token = args.n_layer * 2 * C * (3 * C + C + 8 * C) + 2 * C * args.n_bins  # qkv, proj, MLP; head
+    kv_bytes_per_key = args.n_layer * 2 * C * 4  # every layer's key and value, fp32
+    prefix = args.context * D + obs_dim
+    flops = sum(per_token + args.n_layer * 4 * (i + 1) * C for i in range(prefix))  # the prefix, one row
+    read = sum((i + 1) * kv_bytes_per_key for i in range(prefix))
+    for t in range(args.horizon):
+        steps = [(W * E, j) for j in range(act_dim + 2)]  # expanded beams: actions, reward, value
+        if t < args.horizon - 1:
+            steps += [(W, act_dim + 2 + j) for j in range(obs_dim)]  # kept beams: the next state
+        for rows, j in steps:
+            own = D * t + j + 1  # this row's keys after the shared prefix
+            flops += rows * (per_token + args.n_layer * 4 * (prefix + own) * C)
+            read += (prefix + W * D * t + rows * (j + 1)) * kv_bytes_per_key  # prefix once, parents once
+    return flops, read
 
 
-class RecomputePlanner(tt.Planner):
-    """Same search; every token reruns the model over the whole prefix (no key-value cache)."""
-
-    def _cache(self, tokens):
-        return {"kv": [], "pos": torch.arange(tokens.shape[1]), "tokens": tokens}
-
-    def prefix(self, context, obs, goal=None):
-        bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
-        x = torch.as_tensor(bins)[None]
-        return self.model(x, 0)[0][:, -1], self._cache(x)
-
-    def step(self, tokens, cache):
-        x = torch.cat([cache["tokens"], tokens[:, None]], 1)
-        return self.model(x, 0)[0][:, -1], self._cache(x)
+def machine_rates(threads):
+    """fp32 GFLOP/s of a 1024^3 matmul and GB/s of summing a 512 MB tensor, on this many threads."""
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    big = torch.ones(128 * 1024 * 1024)  # written once, so that its pages exist
+    a @ b, big.sum()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(20):
+        a @ b
+    gflops = 20 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
+    t0 = time.perf_counter()
+    for _ in range(5):
+        big.sum()
+    gbps = 5 * big.numel() * 4 / (time.perf_counter() - t0) / 1e9
+    return gflops, gbps
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--cached-calls", type=int, default=3)
-    parser.add_argument("--recompute-calls", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--calls", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--profile", action="store_true")
     flags = parser.parse_args()
-    if flags.threads:
-        torch.set_num_threads(flags.threads)
-    tt.reorder_cache = reorder_with_tokens
+    if flags.calls < 1 or flags.threads < 1:
+        parser.error("--calls and --threads must be at least 1")
+    torch.set_num_threads(flags.threads)
     obs_dim, act_dim = 11, 3
     D = obs_dim + act_dim + 2
     args = tt.Args(horizon=15, context=5, beam_width=128, n_expand=2, n_embd=128, n_layer=4, n_head=4, n_bins=100)
@@ -66,23 +82,29 @@ def main():
                    0.0).eval()
     context = [disc.encode(rng.normal(size=D)) for _ in range(args.context)]
     obs = rng.normal(size=obs_dim)
-    results, chosen = {}, {}
-    for name, cls, calls in (("cached", tt.Planner, flags.cached_calls),
-                             ("recompute", RecomputePlanner, flags.recompute_calls)):
-        planner = cls(model, disc, args, obs_dim, act_dim, "cpu")
-        torch.manual_seed(1)
-        planner.plan(context, obs) if name == "cached" else None  # warm-up
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            torch.manual_seed(1)
-            chosen[name] = planner.plan(context, obs)
-        results[name] = (time.perf_counter() - t0) / calls
-        print(f"{name}: {results[name]:.2f} s per environment step ({calls} calls)", flush=True)
+    planner = tt.Planner(model, disc, args, obs_dim, act_dim, "cpu")
+    torch.manual_seed(1)
+    planner.plan(context, obs)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(flags.calls):
+        planner.plan(context, obs)
+    seconds = (time.perf_counter() - t0) / flags.calls
+    flops, read = plan_cost(args, obs_dim, act_dim)
+    gflops, gbps = machine_rates(flags.threads)
+    bound = flops / (gflops * 1e9)
     print(f"Hopper-sized plan (beam {args.beam_width}, expansion {args.n_expand}, horizon {args.horizon}, context "
-          f"{args.context}, {args.n_layer}x{args.n_embd}-d, {torch.get_num_threads()} torch threads): cached "
-          f"{results['cached']:.2f} s, recompute {results['recompute']:.2f} s per step: "
-          f"x{results['recompute'] / results['cached']:.1f}; same planned action: "
-          f"{np.array_equal(chosen['cached'], chosen['recompute'])}")
+          f"{args.context}, {args.n_layer}x{args.n_embd}-d), {flags.threads} torch threads:")
+    print(f"plan {seconds:.2f} s per environment step ({flags.calls} calls) | {flops / 1e9:.1f} GFLOP | matmul "
+          f"{gflops:.0f} GFLOP/s | compute bound {bound:.2f} s | ratio {seconds / bound:.1f}")
+    print(f"attention reads {read / 1e9:.1f} GB of cached keys and values | memory {gbps:.1f} GB/s | memory "
+          f"bound {read / (gbps * 1e9):.2f} s | the authors' beam_plan: {AUTHORS_SECONDS} s on one thread "
+          f"(x{AUTHORS_SECONDS / seconds:.0f})")
+    if flags.profile:
+        profiler = cProfile.Profile()
+        profiler.enable()
+        planner.plan(context, obs)
+        profiler.disable()
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(12)
 
 
 if __name__ == "__main__":

@@ -71,19 +71,35 @@ def test_filter_cdf_drops_the_unlikely_tail():
     torch.testing.assert_close(probs, torch.tensor([[0.0, 4 / 7, 0.0, 3 / 7]]))
 
 
+class History:
+    """A stand-in for tt.Cache that keeps each row's tokens (for hand-built models and recomputation)."""
+
+    def __init__(self, tokens=None):
+        self.rows = [[] if tokens is None else list(tokens)]
+
+    def push(self, rows, room):  # child b extends row b % R, as in tt.Cache
+        self.rows = [list(self.rows[b % len(self.rows)]) for b in range(rows)]
+
+    def keep(self, index, room):
+        self.rows = [list(self.rows[i % len(self.rows)]) for i in index.tolist()]
+
+    def append(self, tokens):
+        for row, token in zip(self.rows, tokens.tolist()):
+            row.append(token)
+
+
 def test_beam_search_finds_the_most_likely_sequence():
     # A hand-built chain: p(first) = [0.6, 0.4]; after 0 -> [0.5, 0.5]; after 1 -> [0.95, 0.05].
     # Greedy takes 0 then 0 or 1 (p = 0.3); the best sequence is 1, 0 (p = 0.38).
     table = torch.log(torch.tensor([[0.5, 0.5], [0.95, 0.05]]))
 
     def step(token, cache):
-        return table[token], cache
+        return table[token]
 
     first = torch.log(torch.tensor([[0.6, 0.4]]))
-    cache = {"kv": [], "pos": torch.zeros(1)}
-    seqs, logp = tt.beam_search(step, first, cache, 2, beam_width=2)
+    seqs, logp = tt.beam_search(step, first, History(), 2, beam_width=2)
     assert seqs[0].tolist() == [1, 0] and logp[0].item() == pytest.approx(math.log(0.38))
-    greedy, _ = tt.beam_search(step, first, cache, 2, beam_width=1)
+    greedy, _ = tt.beam_search(step, first, History(), 2, beam_width=1)
     assert greedy[0, 0].item() == 0  # a beam of one is greedy and misses it
 
 
@@ -100,26 +116,101 @@ def test_cached_decoding_equals_recomputation(goal_dim):
     bins = torch.randint(0, 7, (3, 23))
     goal = torch.randint(0, 7, (3, goal_dim)) if goal_dim else None
     with torch.no_grad():
-        full, _ = model(bins, 0, model.encode_goal(goal) if goal_dim else None)
-        logits, cache = model(bins[:, :6], 0, model.encode_goal(goal) if goal_dim else None)
-        pieces = [logits]
+        full = model(bins, 0, goal=goal)
+        cache = tt.Cache(model, 3, goal_dim + 23)
+        if goal_dim:
+            model.encode_goal(goal, cache)
+        pieces = [model(bins[:, :6], 0, cache)]
         for t in range(6, 23):
-            logits, cache = model(bins[:, t:t + 1], t, cache)
-            pieces.append(logits)
+            pieces.append(model(bins[:, t:t + 1], t, cache))
     torch.testing.assert_close(torch.cat(pieces, 1), full, atol=1e-5, rtol=1e-5)
+
+
+class RecomputePlanner(tt.Planner):
+    """The same searches with every token's logits recomputed from the row's whole history."""
+
+    def prefix(self, context, obs, goal=None):
+        bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
+        cache = History(bins)
+        return self.step(None, cache), cache
+
+    def step(self, tokens, cache):
+        if tokens is not None:
+            cache.append(tokens)
+        return self.model(torch.tensor(cache.rows), 0)[:, -1]
+
+
+def _planner_pair(task):
+    obs_dim, act_dim = 3, 2
+    D, n_bins = obs_dim + act_dim + 2, 9
+    args = tt.Args(**{**TINY, "horizon": 3, "context": 2, "beam_width": 4, "n_expand": 2, "n_bins": n_bins,
+                      "task": task})
+    torch.manual_seed(0)
+    model = tt.GPT(D, n_bins, 5 * D, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
+    for p in model.parameters():  # spread-out logits, so that beams differ
+        torch.nn.init.normal_(p, std=0.5)
+    rng = np.random.default_rng(0)
+    disc = tt.Discretizer(rng.normal(size=(500, D)), n_bins)
+    context = [disc.encode(rng.normal(size=D)) for _ in range(2)]
+    obs = rng.normal(size=obs_dim)
+    return [cls(model, disc, args, obs_dim, act_dim, "cpu") for cls in (tt.Planner, RecomputePlanner)], context, obs
+
+
+def test_cached_plan_equals_recomputation():
+    # the levels of tt.Cache (shared prefix, expansion without copies, gathers at beam selection) against
+    # recomputing every token from its row's history: the same sampled actions, so the same plan
+    (cached, recompute), context, obs = _planner_pair("offline_rl")
+    plans = []
+    for planner in (cached, recompute):
+        torch.manual_seed(1)
+        plans.append([planner.plan(context, obs).tolist() for _ in range(3)])
+    assert plans[0] == plans[1]
+
+
+def test_cached_trajectory_beam_equals_recomputation():
+    (cached, recompute), context, obs = _planner_pair("imitation")
+    assert cached.imitate(context, obs).tolist() == recompute.imitate(context, obs).tolist()
+
+
+def test_trajectory_beam_search_beats_the_action_greedy_choice():
+    # A hand-built model of 1-d states and actions (D = 4: s, a, r, V; 4 bins): the first action is bin 0
+    # with p 0.6, bin 1 with 0.4; after action 0 the reward is uniform over the 4 bins, after action 1 it is
+    # bin 0 with p 1; every other token is bin 0 with p 1. The likeliest one-transition trajectory starts with
+    # action 1 (0.4 * 1 > 0.6 * 1/4), so the trajectory-level beam picks 1 where the action alone picks 0.
+    log = torch.log
+
+    class HandBuilt(tt.Planner):
+        def prefix(self, context, obs, goal=None):
+            return log(torch.tensor([[0.6, 0.4, 1e-9, 1e-9]])), History()
+
+        def step(self, tokens, cache):
+            cache.append(tokens)
+            rows = []
+            for row in cache.rows:
+                if len(row) == 1 and row[0] == 0:  # the reward after action 0
+                    rows.append(torch.full((4,), 0.25))
+                else:
+                    rows.append(torch.tensor([1.0, 1e-9, 1e-9, 1e-9]))
+            return log(torch.stack(rows))
+
+    disc = tt.Discretizer(np.random.default_rng(0).normal(size=(100, 4)), 4)
+    for width, horizon, first in ((2, 1, 1), (2, 2, 1), (1, 2, 0)):  # a beam of one is greedy
+        args = tt.Args(**{**TINY, "beam_width": width, "horizon": horizon, "n_bins": 4, "task": "imitation"})
+        planner = HandBuilt(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
+        assert planner.imitate([], np.zeros(1)).tolist() == [first]
 
 
 def test_attention_is_causal_and_hides_value_tokens():
     model = _model()
     bins = torch.randint(0, 7, (1, 20))
     with torch.no_grad():
-        base, _ = model(bins, 0)
+        base = model(bins, 0)
         future = bins.clone()
         future[0, 12] = (future[0, 12] + 1) % 7
-        changed, _ = model(future, 0)
+        changed = model(future, 0)
         value = bins.clone()
         value[0, 9] = (value[0, 9] + 3) % 7  # position 9 is a value token (9 % 5 == 4)
-        hidden, _ = model(value, 0)
+        hidden = model(value, 0)
     torch.testing.assert_close(changed[:, :12], base[:, :12])  # nothing before the change moves
     assert not torch.allclose(changed[:, 12:], base[:, 12:])
     mask = torch.ones(20, dtype=torch.bool)
