@@ -35,8 +35,9 @@ Implementation details:
     step; near the episode's end the plan stops there (h = min(H, T - t), as the authors' planners).
 
 Deviations from the paper and the reference code:
- - Both decoders keep a key-value cache during planning, so every planned token costs one position
-   (the reference recomputes the window for every step; its D4RL planner crops it to the last
+ - Both decoders keep a key-value cache during planning, written in place, so every planned token
+   costs one position, and the real context is run once per latent code, not per candidate (the
+   reference recomputes the window for every step; its D4RL planner crops it to the last
    `context` transitions, its toy-car planner keeps the whole window). Here the window is `context +
    horizon` <= K, the trained length.
  - The KL in nats from the logits with log-sigmoids, finite for any logit (the reference: in bits
@@ -236,17 +237,17 @@ class SelfAttention(nn.Module):
         self.n_head, self.dropout = n_head, dropout
         self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
 
-    def forward(self, x, allowed, past=None):
-        """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = past keys + L; past (k, v) (B,
-        nh, S-L, hs)."""
+    def forward(self, x, allowed, cache=None, layer=0):
+        """x (B, L, C); allowed broadcastable to (B, nh, L, S), S = cached keys + L; x's keys and
+        values are written into `cache` (a KVCache) when there is one."""
         B, L, C = x.shape
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2)
                    for t in self.qkv(x).split(C, 2))
-        if past is not None:
-            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        if cache is not None:
+            k, v = cache.write(layer, k, v)
         dropout = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C)), (k, v)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C))
 
 
 class Block(nn.Module):
@@ -258,10 +259,9 @@ class Block(nn.Module):
                                  nn.Linear(4 * n_embd, n_embd),
                                  nn.Dropout(dropout))
 
-    def forward(self, x, allowed, past=None):
-        a, present = self.attn(self.ln_1(x), allowed, past)
-        x = x + a
-        return x + self.mlp(self.ln_2(x)), present
+    def forward(self, x, allowed, cache=None, layer=0):
+        x = x + self.attn(self.ln_1(x), allowed, cache, layer)
+        return x + self.mlp(self.ln_2(x))
 
 
 class Transformer(nn.Module):
@@ -290,21 +290,49 @@ class Transformer(nn.Module):
 
     def forward(self, x, start=0, offset=None, cache=None, valid=None):
         """x (B, L, C) embedded tokens; offset (B, 1, C) a latent embedding added to every token;
-        valid (B, L) bool marks real tokens (the non-causal encoders ignore padding). Returns
-        (outputs, cache)."""
+        valid (B, L) bool marks real tokens (the non-causal encoders ignore padding); a KVCache
+        holds the keys of positions < start and takes x's. Returns (outputs, cache)."""
         B, L, _ = x.shape
         x = x + self.pos[start:start + L] + (0 if offset is None else offset)
         S = start + L
-        if self.causal:
+        if self.causal and L > 1:
             keys = torch.arange(S, device=x.device)
             allowed = keys[None, :] <= keys[start:, None]
+        elif self.causal:  # one new token sees every earlier one: no mask
+            allowed = None
         else:
             allowed = valid[:, None, None, :] if valid is not None else None
-        x, layers = self.drop(x), []
+        x = self.drop(x)
         for i, block in enumerate(self.blocks):
-            x, present = block(x, allowed, None if cache is None else cache[i])
-            layers.append(present)
-        return self.ln_f(x), layers
+            x = block(x, allowed, cache, i)
+        if cache is not None:
+            cache.n += L
+        return self.ln_f(x), cache
+
+
+class KVCache:
+    """A decoder's keys and values while planning, preallocated (layers, 2, rows, heads, tokens,
+    head size) and written in place: a new token costs its own position, never a copy of the
+    past."""
+
+    def __init__(self, decoder, rows):
+        C, n_head = decoder.pos.shape[1], decoder.blocks[0].attn.n_head
+        self.kv = decoder.pos.new_empty(len(decoder.blocks), 2, rows, n_head, decoder.pos.shape[0],
+                                        C // n_head)
+        self.n = 0  # tokens cached
+
+    def write(self, layer, k, v):
+        """Store k, v (rows, heads, L, hs) after the cached tokens; returns all keys and values."""
+        n, L = self.n, k.shape[2]
+        self.kv[layer, 0, :, :, n:n + L], self.kv[layer, 1, :, :, n:n + L] = k, v
+        return self.kv[layer, 0, :, :, :n + L], self.kv[layer, 1, :, :, :n + L]
+
+    def rows(self, index):
+        """A cache of the rows `index` (a prefix computed once per latent code, handed to each
+        candidate that has the code)."""
+        new = KVCache.__new__(KVCache)
+        new.kv, new.n = self.kv.index_select(2, index), self.n
+        return new
 
 
 class SPLT(nn.Module):
@@ -506,21 +534,28 @@ class Planner:
         M), states (R, h + 1, N) of every candidate R = P * W over h = `horizon` steps. Each decoder
         keeps a key-value cache: one token per call."""
         m, a = self.model, self.args
-        R = len(self.z_pi)
+        P, W = len(self.policy_codes), len(self.world_codes)
+        R = P * W
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
-        prefix = lambda dec: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]),
-                                        dec.embed(obs_n[None, -1:])], 1)  # s_0, a_0, ..., s_c
-        hp, cache_p = m.policy_dec(prefix(m.policy_dec).expand(R, -1, -1), 0, off_pi)
-        start_w, pending_w = 0, prefix(m.world_dec).expand(R, -1, -1)  # world decoder: after a_c
-        cache_w, pos = None, hp.shape[1]
+        prefix = lambda dec, rows: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]),
+                                              dec.embed(obs_n[None, -1:])], 1).expand(rows, -1, -1)
+        # The real prefix s_0, a_0, ..., s_c once per latent code (rows i * W and j of the
+        # candidates), then handed to the candidates: policy code r // W, world code r % W.
+        hp, cache_p = m.policy_dec(prefix(m.policy_dec, P), 0, off_pi[::W],
+                                   KVCache(m.policy_dec, P))
+        _, cache_w = m.world_dec(prefix(m.world_dec, W), 0, off_w[:W], KVCache(m.world_dec, W))
+        rows = torch.arange(R, device=self.device)
+        hp, cache_p, cache_w = hp[rows // W], cache_p.rows(rows // W), cache_w.rows(rows % W)
         state = obs_n[-1].expand(R, -1)
         rewards = torch.zeros(R, horizon + 1, device=self.device)
         actions, states = [], [state]
         for t in range(horizon):
             action = m.action_head(hp[:, -1])  # (R, M) z-scored a_t
-            tok_a = m.world_dec.embed(act=action[:, None])
-            hw, cache_w = m.world_dec(torch.cat([pending_w, tok_a], 1), start_w, off_w, cache_w)
+            tokens = m.world_dec.embed(act=action[:, None])
+            if t:  # s_t is new to the world decoder as well
+                tokens = torch.cat([m.world_dec.embed(state[:, None]), tokens], 1)
+            hw, _ = m.world_dec(tokens, cache_w.n, off_w, cache_w)
             diff, r, v = m.world_out(hw[:, -1])
             rewards[:, t] = r * m.reward_std + m.reward_mean
             rewards[:, t + 1] = v * m.value_std + m.value_mean  # V_t closes the score at step t
@@ -531,8 +566,7 @@ class Planner:
             if t < horizon - 1:
                 new_p = torch.cat([m.policy_dec.embed(act=action[:, None]),
                                    m.policy_dec.embed(state[:, None])], 1)
-                hp, cache_p = m.policy_dec(new_p, pos, off_pi, cache_p)
-                start_w, pending_w, pos = pos + 1, m.world_dec.embed(state[:, None]), pos + 2
+                hp, _ = m.policy_dec(new_p, cache_p.n, off_pi, cache_p)
         scores = plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))
         actions = torch.stack(actions, 1) * m.act_std + m.act_mean
         states = torch.stack(states, 1) * m.obs_std + m.obs_mean
