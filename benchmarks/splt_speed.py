@@ -4,7 +4,9 @@
 
 Untrained weights (speed does not depend on them), CarFollowing-v0 data. Planning: all 32 candidates (2 world
 bits, 3 policy bits), horizon 5, 5 context transitions, cached (`splt.Planner`) and recomputing both decoders for
-every token (the reference's way, `RecomputePlanner` from splt_car_following.py), in the same run.
+every token (the reference's way, `RecomputePlanner` from splt_car_following.py), in the same run, beside the
+aims (one thread: at most 10 ms per step at the default size, 20 ms at the paper's) and, at the paper's size, the
+authors' planner (129 ms per step on one thread of this CPU, 79 ms on two; their code, not shipped).
 """
 
 import argparse
@@ -21,8 +23,8 @@ from splt_car_following import RecomputePlanner, time_planner  # noqa: E402
 import envs  # noqa: E402
 import splt  # noqa: E402
 
-SIZES = {"default (2 x 64-d, batch 64)": {},
-         "paper (4 x 128-d, 8 heads, batch 256)": dict(n_layer=4, n_embd=128, n_head=8, batch_size=256)}
+SIZES = {"default (2 x 64-d, batch 64)": ({}, 10),
+         "paper (4 x 128-d, 8 heads, batch 256)": (dict(n_layer=4, n_embd=128, n_head=8, batch_size=256), 20)}
 
 
 def main():
@@ -32,10 +34,10 @@ def main():
     if flags.threads:
         torch.set_num_threads(flags.threads)
     data = envs.car_following_dataset(20_000, seed=0)
-    print(f"| size | training update (s) | planning, cached (ms) | planning, recomputed (ms) |  "
-          f"({torch.get_num_threads()} torch threads)")
-    print("| --- | --- | --- | --- |")
-    for name, kw in SIZES.items():
+    print(f"| size | training update (s) | planning, cached (ms) | aim (ms, one thread) | planning, recomputed (ms) |"
+          f"  ({torch.get_num_threads()} torch threads)")
+    print("| --- | --- | --- | --- | --- |")
+    for name, (kw, aim) in SIZES.items():
         args = splt.Args(**kw)
         windows = splt.Windows(data, args.gamma, args.window)
         torch.manual_seed(0)
@@ -58,7 +60,8 @@ def main():
         space = envs.CarFollowing().action_space
         cached = time_planner(splt.Planner(model, args, space), 100)
         recompute = time_planner(RecomputePlanner(model, args, space), 100)
-        print(f"| {name} | {train_s:.3f} | {cached * 1000:.1f} | {recompute * 1000:.1f} (x{recompute / cached:.1f}) |")
+        print(f"| {name} | {train_s:.3f} | {cached * 1000:.1f} | {aim} | {recompute * 1000:.1f} "
+              f"(x{recompute / cached:.1f}) |")
 
 
 if __name__ == "__main__":
