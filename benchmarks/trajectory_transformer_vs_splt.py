@@ -1,0 +1,110 @@
+"""The Trajectory Transformer against SPLT on CarFollowing-v0 at an equal budget: the SPLT paper's question.
+
+    python benchmarks/trajectory_transformer_vs_splt.py run {trajectory_transformer,splt} --seed K [flags]
+    python benchmarks/trajectory_transformer_vs_splt.py table
+
+Both train on car_following_dataset(100_000, seed K) with the same transformer size (2 layers, 64-d, 4 heads:
+splt.py's defaults), windows of 10 transitions (context 5 + horizon 5) and the same number of windows (15,000
+updates at batch 64), then plan on the protocol (100 episodes, episode i seeded with i, the lead stops iff i is
+even), each plan stopping at the episode's end. The Trajectory Transformer plans with the paper's beam 128 and
+expansion 2; SPLT's one model is evaluated with each aggregation over world codes (min, the robust choice; max;
+mean). `run` replaces that method's rows for the seed in docs/trajectory_transformer/car_following.csv (columns
+policy, seed, mean_return, crash_rate, updates, batch_size), with the seed's dataset episodes and the best IDM
+driver beside them; extra flags go to the algorithm's script (e.g. --threads 1). `table` prints mean +- std over
+seeds for every policy.
+"""
+
+import copy
+import csv
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+import envs  # noqa: E402
+
+CSV = os.path.join(os.path.dirname(__file__), "..", "docs", "trajectory_transformer", "car_following.csv")
+FIELDS = ["policy", "seed", "mean_return", "crash_rate", "updates", "batch_size"]
+SHARED = ["--dataset", "car_following", "--dataset-steps", "100000", "--n-layer", "2", "--n-embd", "64",
+          "--n-head", "4", "--batch-size", "64", "--train-steps", "15000", "--horizon", "5", "--context", "5",
+          "--eval-episodes", "100"]
+OWN = {"trajectory_transformer": ["--beam-width", "128", "--n-expand", "2"], "splt": ["--window", "10"]}
+
+
+def read_rows():
+    if not os.path.isfile(CSV):
+        return []
+    with open(CSV, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_rows(rows):
+    os.makedirs(os.path.dirname(CSV), exist_ok=True)
+    with open(CSV + ".tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(sorted(rows, key=lambda r: (r["policy"], int(r["seed"]))))
+    os.replace(CSV + ".tmp", CSV)
+
+
+def run(method, extra):
+    if method == "trajectory_transformer":
+        import trajectory_transformer as module
+    elif method == "splt":
+        import splt as module
+    else:
+        sys.exit(f"unknown method {method!r}: trajectory_transformer or splt")
+    args = module.parse_args(SHARED + OWN[method] + extra)
+    args.run_dir = args.run_dir or f"runs/bench_{method}_vs_seed{args.seed}"
+    out = module.main(args)
+    new = []
+    if method == "trajectory_transformer":
+        new.append(("trajectory_transformer", out["eval_return"], 1 - out["eval_success"]))
+    else:
+        new.append((f"splt_{args.aggregate}", out["eval_return"], out["eval_crash_rate"]))
+        model, _ = module.load_model(os.path.join(out["run_dir"], "checkpoint.pt"))
+        for aggregate in sorted({"min", "max", "mean"} - {args.aggregate}):
+            a = copy.copy(args)
+            a.aggregate = aggregate
+            planner = module.Planner(model, a, envs.CarFollowing().action_space)
+            returns, crashed, _ = module.evaluate(planner, "CarFollowing-v0", args.eval_episodes)
+            new.append((f"splt_{aggregate}", np.mean(returns), np.mean(crashed)))
+    episodes = envs.split_episodes(envs.car_following_dataset(args.dataset_steps, args.seed))
+    new.append(("dataset", np.mean([ep["rewards"].sum() for ep in episodes]),
+                np.mean([ep["terminals"][-1] for ep in episodes])))
+    idm_returns, idm_crashed = envs.car_following_protocol(lambda o: envs.idm_action(o, 0.4))
+    new.append(("idm_best", np.mean(idm_returns), np.mean(idm_crashed)))
+    names = {name for name, _, _ in new}
+    rows = [r for r in read_rows() if not (r["policy"] in names and int(r["seed"]) == args.seed)]
+    for name, ret, crash in new:
+        updates, batch = (args.train_steps, args.batch_size) if name not in ("dataset", "idm_best") else ("", "")
+        rows.append({"policy": name, "seed": args.seed, "mean_return": round(float(ret), 2),
+                     "crash_rate": round(float(crash), 3), "updates": updates, "batch_size": batch})
+        print(f"{name}, seed {args.seed}: return {ret:.2f}, crash rate {crash:.3f}")
+    write_rows(rows)
+
+
+def table():
+    rows = read_rows()
+    if not rows:
+        sys.exit(f"no rows in {CSV}: run a method first")
+    print("| policy | seeds | mean return | crash rate | updates x batch |")
+    print("| --- | --- | --- | --- | --- |")
+    order = ["trajectory_transformer", "splt_min", "splt_max", "splt_mean", "dataset", "idm_best"]
+    for name in sorted({r["policy"] for r in rows}, key=lambda n: order.index(n) if n in order else 99):
+        mine = [r for r in rows if r["policy"] == name]
+        ret = np.array([float(r["mean_return"]) for r in mine])
+        crash = np.array([float(r["crash_rate"]) for r in mine])
+        budget = f"{mine[0]['updates']} x {mine[0]['batch_size']}" if mine[0]["updates"] else "-"
+        print(f"| {name} | {', '.join(r['seed'] for r in mine)} | {ret.mean():.1f} +- {ret.std():.1f} | "
+              f"{crash.mean():.3f} +- {crash.std():.3f} | {budget} |")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "run":
+        run(sys.argv[2], sys.argv[3:])
+    elif sys.argv[1:] == ["table"]:
+        table()
+    else:
+        sys.exit(__doc__)
