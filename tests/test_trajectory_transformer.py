@@ -143,10 +143,10 @@ class RecomputePlanner(tt.Planner):
 def _planner_pair(task):
     obs_dim, act_dim = 3, 2
     D, n_bins = obs_dim + act_dim + 2, 9
-    args = tt.Args(**{**TINY, "horizon": 3, "context": 2, "beam_width": 4, "n_expand": 2, "n_bins": n_bins,
-                      "task": task})
+    args = tt.Args(**{**TINY, "horizon": 4, "context": 2, "beam_width": 4, "n_expand": 2, "n_bins": n_bins,
+                      "task": task})  # horizon 4: the third beam selection reuses the buffer freed by the first
     torch.manual_seed(0)
-    model = tt.GPT(D, n_bins, 5 * D, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
+    model = tt.GPT(D, n_bins, 6 * D, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
     for p in model.parameters():  # spread-out logits, so that beams differ
         torch.nn.init.normal_(p, std=0.5)
     rng = np.random.default_rng(0)
