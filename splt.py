@@ -328,11 +328,10 @@ class KVCache:
         return self.kv[layer, 0, :, :, :n + L], self.kv[layer, 1, :, :, :n + L]
 
     def rows(self, index):
-        """A cache of the rows `index` (a prefix computed once per latent code, handed to each
-        candidate that has the code)."""
-        new = KVCache.__new__(KVCache)
-        new.kv, new.n = self.kv.index_select(2, index), self.n
-        return new
+        """Keep the rows `index` (a prefix computed once per latent code, handed to each candidate
+        that has the code); returns the cache."""
+        self.kv = self.kv.index_select(2, index)
+        return self
 
 
 class SPLT(nn.Module):

@@ -428,6 +428,7 @@ class Cache:
                             "n": 0})
 
     def positions(self):
+        """The trajectory positions of every cached key, level by level (-1: goal tokens)."""
         return torch.cat([level["pos"][:level["n"]] for level in self.levels])
 
     def attend(self, layer, q, k, v, allowed):

@@ -5,11 +5,12 @@
 Loads the checkpoint of a `trajectory_transformer.py` run on `car_following` or `car_following_idm` (offline RL
 or imitation), drives one episode in which the lead stops (seed 0) and one in which it drives on (seed 1) with
 the run's planner, and draws the ego's speed and its gap to the lead over time beside IDM with headway 0.4 (the
-best driver in the data): docs/trajectory_transformer/{task}.png.
+best driver in the data): docs/trajectory_transformer/{task}.png. Prints the planner's time per environment step.
 """
 
 import os
 import sys
+import time
 
 import numpy as np
 import torch
@@ -50,10 +51,18 @@ def main(path):
     planner, args = load_planner(path)
     space = envs.CarFollowing().action_space
     decode = planner.plan if args.task == "offline_rl" else planner.imitate
+    length, seconds = tt.episode_length(envs.CarFollowing()), []
 
     def drive_planner(seed):
         context = []  # the real transitions as bins, as tt.evaluate keeps them
-        policy = lambda obs: tt.to_env_action(decode(context[-args.context:], obs), planner.disc, [4], space)
+
+        def policy(obs):
+            t0 = time.perf_counter()
+            horizon = min(args.horizon, length - len(context))  # the plan stops at the episode's end
+            bins = decode(context[-args.context:], obs, horizon=horizon)
+            seconds.append(time.perf_counter() - t0)
+            return tt.to_env_action(bins, planner.disc, [4], space)
+
         return drive(policy, seed, lambda obs, action, reward: context.append(planner.context_entry(obs, action,
                                                                                                       reward)))
 
@@ -82,6 +91,8 @@ def main(path):
     out = os.path.join(os.path.dirname(__file__), "..", "docs", "trajectory_transformer", f"{args.task}.png")
     fig.savefig(out, dpi=110)
     print(f"wrote docs/trajectory_transformer/{args.task}.png")
+    print(f"planning: {np.mean(seconds) * 1000:.0f} ms per environment step ({len(seconds)} steps, "
+          f"{torch.get_num_threads()} torch threads)")
 
 
 if __name__ == "__main__":
