@@ -1,25 +1,16 @@
-"""Environments and offline datasets shared by the four algorithm scripts.
+"""Environments and offline datasets shared by the four algorithm scripts; no learning code.
 
-Three small tasks, each the one a paper in this project was tested on, simplified so that it trains
-on a CPU:
+- ``HiddenOrderBalls-v0``: TransDreamer's hidden order memory task (Chen et al. 2022), a top-down grid
+  version of the authors' MiniGrid ``OrderMemoryLargeS8N*``.
+- ``CarFollowing-v0``: SPLT's stochastic car following (Villaflor et al. 2022, the authors' ``toy_car.py``):
+  the lead car stops at a sign or drives on, which the ego car cannot know.
+- ``FourRooms-v0``: Sutton's four rooms, the goal in the observation: Trajectory Transformer goal reaching.
 
-- ``HiddenOrderBalls-v0``: TransDreamer's hidden order discovery memory task (Chen et al. 2022,
-  arXiv:2202.09481), a top-down grid version of the authors' MiniGrid ``OrderMemoryLargeS8N*`` task.
-- ``CarFollowing-v0``: SPLT Transformer's stochastic car-following task (Villaflor et al. 2022),
-  following the authors' ``toy_car.py``: the lead car either stops at a sign or drives on, which the
-  ego car cannot know.
-- ``FourRooms-v0``: Sutton's four-rooms grid with a goal in the observation, for goal-conditioned
-  decoding with the Trajectory Transformer (Janner et al. 2021, arXiv:2106.02039).
-
-Offline data uses one format, the D4RL dictionary (``observations``, ``actions``, ``rewards``,
-``next_observations``, ``terminals``, ``timeouts``; one row per transition): ``collect_dataset``,
-``save_dataset`` / ``load_dataset``, ``split_episodes`` and ``load_minari`` (Minari is D4RL's
-maintained successor). ``make_env`` builds any of the three or any Gymnasium id (MuJoCo tasks
-included). This module holds no learning code.
+Offline data is the D4RL dictionary (``observations``, ``actions``, ``rewards``, ``next_observations``,
+``terminals``, ``timeouts``; one row per transition). ``make_env`` builds these or any Gymnasium id.
 """
 
 import os
-import tempfile
 from collections import deque
 
 import gymnasium as gym
@@ -31,17 +22,22 @@ UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])  # (d_row, d_col) per action
 
 
-def _check_discrete(action, n):
-    """Return `action` as an int, or raise ValueError if it is not one of 0..n-1."""
-    a = np.asarray(action)
-    if a.shape != () or not np.issubdtype(a.dtype, np.integer) or not 0 <= int(a) < n:
-        raise ValueError(f"action {action!r} is outside the action space Discrete({n})")
-    return int(a)
+def _require(ok, message):
+    if not ok:
+        raise ValueError(message)
 
 
-def _check_render_mode(render_mode):
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+def _checked(action, space):
+    """`action` as the env takes it (an int, or a float array clipped by at most 1e-6), or a ValueError."""
+    if isinstance(space, spaces.Discrete):
+        a = np.asarray(action)
+        ok = a.shape == () and np.issubdtype(a.dtype, np.integer) and 0 <= int(a) < space.n
+    else:
+        a = np.asarray(action, dtype=np.float64)
+        near = np.clip(a, space.low, space.high) if a.shape == space.shape else a
+        ok = a.shape == space.shape and bool(np.all(np.abs(a - near) <= 1e-6))  # NaN fails too
+    _require(ok, f"action {action!r} is outside the action space {space}")
+    return int(a) if isinstance(space, spaces.Discrete) else near.astype(space.dtype)
 
 
 # -------------------- HiddenOrderBalls-v0 ---------------------------------------------------------
@@ -55,41 +51,32 @@ MIN_BALL_DISTANCE = 3  # Manhattan distance between any two balls
 class HiddenOrderBalls(gym.Env):
     """Collect the balls in a hidden order that the agent can only discover by trial and remember.
 
-    Every reset draws ball cells (pairwise Manhattan distance >= 3, never the start cell) and a
-    hidden order. Stepping onto the next ball of the order pays +3 (once per position per round) and
-    removes it; stepping onto another ball costs nothing but restores every ball, resets progress
-    and returns the agent to the cell it came from. Collecting all balls completes a round: every
-    position pays again, balls reappear, the agent restarts.
+    Every reset draws ball cells (pairwise Manhattan distance >= 3, never the start cell) and a hidden order.
+    Stepping onto the next ball of the order pays +3 (once per position per round) and removes it; stepping
+    onto another ball costs nothing but restores every ball, resets progress and returns the agent to the
+    cell it came from. Collecting all balls completes a round: all pay again, reappear, the agent restarts.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(self, size=8, num_balls=4, max_steps=100, view="full", cell_px=2, render_mode=None):
-        if not 1 <= num_balls <= len(BALL_COLOURS):
-            raise ValueError(f"num_balls must be in 1..{len(BALL_COLOURS)}, got {num_balls}")
-        if size < 2:
-            raise ValueError(f"size must be at least 2, got {size}")
-        if max_steps < 1:
-            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
-        if view not in ("full", "egocentric"):
-            raise ValueError(f"view must be 'full' or 'egocentric', got {view!r}")
-        if cell_px < 1:
-            raise ValueError(f"cell_px must be at least 1, got {cell_px}")
-        _check_render_mode(render_mode)
+        _require(1 <= num_balls <= len(BALL_COLOURS), f"num_balls must be in 1..{len(BALL_COLOURS)}, got {num_balls}")
+        _require(size >= 2, f"size must be at least 2, got {size}")
+        _require(max_steps >= 1, f"max_steps must be at least 1, got {max_steps}")
+        _require(view in ("full", "egocentric"), f"view must be 'full' or 'egocentric', got {view!r}")
+        _require(cell_px >= 1, f"cell_px must be at least 1, got {cell_px}")
+        _require(render_mode in (None, "rgb_array"), f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.size, self.num_balls, self.max_steps, self.view, self.cell_px = size, num_balls, max_steps, view, cell_px
-        self.render_mode = render_mode
-        self.start_cell = (size - 1, size // 2)
+        self.render_mode, self.start_cell = render_mode, (size - 1, size // 2)
         self._free_cells = [(r, c) for r in range(size) for c in range(size) if (r, c) != self.start_cell]
-        if self._systematic_placement(self._free_cells) is None:
-            raise ValueError(f"size={size} is too small to place num_balls={num_balls} balls at Manhattan "
-                             f"distance >= {MIN_BALL_DISTANCE}")
+        _require(self._systematic_placement(self._free_cells) is not None, f"size={size} is too small to place "
+                 f"num_balls={num_balls} balls at Manhattan distance >= {MIN_BALL_DISTANCE}")
         cells = 7 if view == "egocentric" else size
         self.observation_space = spaces.Box(0, 255, (3, cells * cell_px, cells * cell_px), np.uint8)
         self.action_space = spaces.Discrete(4)
 
     def _systematic_placement(self, cells):
-        """Depth-first search for num_balls cells of `cells` (in the given order) at the required
-        spacing."""
+        """Depth-first search for num_balls cells of `cells` (in their order) at the required spacing."""
         chosen = []
 
         def extend(start):
@@ -119,18 +106,16 @@ class HiddenOrderBalls(gym.Env):
         super().reset(seed=seed)
         self.ball_cells = self._place_balls()  # ball_cells[b] = (row, col) of ball b
         self.order = [int(b) for b in self.np_random.permutation(self.num_balls)]  # order[k] = k-th ball to take
-        self.agent_cell = self.start_cell
-        self.visible = [True] * self.num_balls
+        self.agent_cell, self.visible = self.start_cell, [True] * self.num_balls
         self.paid = [False] * self.num_balls  # paid[k]: position k of the order has paid in this round
         self.progress, self.rounds, self.steps = 0, 0, 0
         return self._obs(), self._info()
 
     def step(self, action):
-        action = _check_discrete(action, 4)
+        action = _checked(action, self.action_space)
         self.steps += 1
         reward = 0.0
-        row = int(min(max(self.agent_cell[0] + MOVES[action][0], 0), self.size - 1))
-        col = int(min(max(self.agent_cell[1] + MOVES[action][1], 0), self.size - 1))
+        row, col = (int(x) for x in np.clip(np.add(self.agent_cell, MOVES[action]), 0, self.size - 1))
         ball = next((b for b in range(self.num_balls) if self.visible[b] and self.ball_cells[b] == (row, col)), None)
         if ball is None:
             self.agent_cell = (row, col)
@@ -141,16 +126,11 @@ class HiddenOrderBalls(gym.Env):
             self.agent_cell = (row, col)
             self.progress += 1
             if self.progress == self.num_balls:  # round complete: everything restarts, same order
-                self.rounds += 1
-                self.progress = 0
-                self.paid = [False] * self.num_balls
-                self.visible = [True] * self.num_balls
-                self.agent_cell = self.start_cell
+                self.rounds, self.progress, self.agent_cell = self.rounds + 1, 0, self.start_cell
+                self.paid, self.visible = [False] * self.num_balls, [True] * self.num_balls
         else:  # a wrong ball: balls and progress restored, agent stays on the cell it came from
-            self.visible = [True] * self.num_balls
-            self.progress = 0
-        truncated = self.steps >= self.max_steps
-        return self._obs(), reward, False, truncated, self._info()
+            self.visible, self.progress = [True] * self.num_balls, 0
+        return self._obs(), reward, False, self.steps >= self.max_steps, self._info()  # never terminates
 
     def _info(self):
         return {"success": self.rounds > 0, "rounds": self.rounds, "progress": self.progress}
@@ -174,101 +154,44 @@ class HiddenOrderBalls(gym.Env):
         return np.ascontiguousarray(img.transpose(2, 0, 1))  # (3, H, W)
 
     def render(self):
-        if self.render_mode == "rgb_array":
-            img = self._cell_colours().repeat(16, 0).repeat(16, 1)
-            img[::16], img[:, ::16] = 40, 40  # grid lines
-            return img  # (H, W, 3)
-        return None
-
-
-def hidden_order_expert(env, memory=True, seed=0):
-    """A scripted HiddenOrderBalls policy, `policy(obs) -> action`, for reference returns.
-
-    It walks shortest paths (around the other balls) to a chosen ball, reading the unwrapped env's
-    ball cells, visible balls, agent cell and progress, but never `order`. With `memory` it
-    remembers, within the episode, which ball was right or wrong at each position of the order and
-    picks the right one or an untried one; without it the next ball is drawn at random from those on
-    the grid. Call it once per step, after reset and each step.
-    """
-    u, rng = env.unwrapped, np.random.default_rng(seed)
-    state = {}
-
-    def policy(obs):
-        if u.steps == 0:  # a new episode: forget everything
-            state.update(right={}, wrong={k: set() for k in range(u.num_balls)}, pending=None, target=None)
-        if state["pending"] is not None:  # learn from the last step onto a ball
-            k, ball, rounds = state["pending"]
-            if u.rounds > rounds or u.progress == k + 1:
-                state["right"][k] = ball
-            else:
-                state["wrong"][k].add(ball)
-            state["pending"] = state["target"] = None
-        k = u.progress
-        balls = [b for b in range(u.num_balls) if u.visible[b]]
-        if state["target"] not in balls:
-            untried = [b for b in balls if b not in state["wrong"][k]] if memory else balls
-            state["target"] = state["right"].get(k) if memory and k in state["right"] else rng.choice(untried)
-        goal = u.ball_cells[state["target"]]
-        blocked = {u.ball_cells[b] for b in balls if b != state["target"]}
-        parents, frontier = {goal: None}, deque([goal])  # breadth-first search back from the goal
-        while frontier and u.agent_cell not in parents:
-            cell = frontier.popleft()
-            for move in MOVES:
-                nxt = (cell[0] - int(move[0]), cell[1] - int(move[1]))
-                if 0 <= nxt[0] < u.size and 0 <= nxt[1] < u.size and nxt not in parents and nxt not in blocked:
-                    parents[nxt] = cell
-                    frontier.append(nxt)
-        step_to = parents.get(u.agent_cell, goal)  # boxed in by balls: head straight for the goal
-        d_row, d_col = step_to[0] - u.agent_cell[0], step_to[1] - u.agent_cell[1]
-        if parents.get(u.agent_cell) == goal:  # this step lands on the target: see what it does next call
-            state["pending"] = (k, state["target"], u.rounds)
-        return (UP if d_row < 0 else DOWN) if d_row else (LEFT if d_col < 0 else RIGHT)
-
-    return policy
+        if self.render_mode != "rgb_array":
+            return None
+        img = self._cell_colours().repeat(16, 0).repeat(16, 1)
+        img[::16], img[:, ::16] = 40, 40  # grid lines
+        return img  # (H, W, 3)
 
 
 # -------------------- CarFollowing-v0 -------------------------------------------------------------
 class CarFollowing(gym.Env):
-    """Follow a lead car that, unknown to the ego car, either stops at a sign at x = 70 m or drives
-    on.
+    """Follow a lead car that, unknown to the ego car, stops at a sign at x = 70 m or drives on.
 
-    State ``[ego_x, ego_v, lead_x, lead_v]``; action: ego acceleration in [-1, 1]. Reward ``dt *
-    ego_v`` per step; a gap ``lead_x - ego_x <= 5`` is a crash: -100 and termination. 40 steps of
-    0.25 s (truncation). The stopping lead brakes whenever it is inside its stopping distance of the
-    sign and accelerates otherwise, so it creeps towards and past the sign at 1-2 m/s (the authors'
-    rule; a full stop would let it drive on).
+    State ``[ego_x, ego_v, lead_x, lead_v]``; action: ego acceleration in [-1, 1]. Reward ``dt * ego_v`` per
+    step; a gap ``lead_x - ego_x <= 5`` is a crash: -100 and termination. 40 steps of 0.25 s (truncation).
+    The stopping lead brakes inside its stopping distance of the sign: it creeps to and past it at 1-2 m/s.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
     dt, max_v, sign_x, crash_dist, crash_penalty, horizon = 0.25, 10.0, 70.0, 5.0, 100.0, 40
 
-    def __init__(self, lead_stops=None, render_mode=None):
-        if lead_stops not in (None, True, False):
-            raise ValueError(f"lead_stops must be None, True or False, got {lead_stops!r}")
-        _check_render_mode(render_mode)
-        self.lead_stops_arg, self.render_mode = lead_stops, render_mode
-        high = np.array([200.0, self.max_v, 200.0, self.max_v], np.float32)  # 10 s at 10 m/s stays far below
-        self.observation_space = spaces.Box(np.zeros(4, np.float32), high, dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    def __init__(self, lead_stops=None):
+        _require(lead_stops in (None, True, False), f"lead_stops must be None, True or False, got {lead_stops!r}")
+        self.lead_stops_arg = lead_stops
+        high = np.array([200.0, self.max_v, 200.0, self.max_v], np.float32)  # in 10 s at 10 m/s x stays < 200
+        self.observation_space, self.action_space = spaces.Box(0.0, high), spaces.Box(-1.0, 1.0, (1,), np.float32)
 
     def reset(self, *, seed=None, options=None):
-        """`options={"lead_stops": bool}` forces the lead's mode for this episode (the evaluation
-        protocol)."""
+        """`options={"lead_stops": bool}` forces the lead's mode for this episode (the protocol)."""
         super().reset(seed=seed)
         self.ego_x, self.ego_v = 0.0, self.max_v
-        self.lead_x = float(self.np_random.uniform(10.0, 20.0))
-        self.lead_v = float(self.np_random.uniform(7.5, 10.0))
+        self.lead_x, self.lead_v = float(self.np_random.uniform(10.0, 20.0)), float(self.np_random.uniform(7.5, 10.0))
         coin = bool(self.np_random.random() < 0.5)  # always drawn, so a forced mode leaves the RNG stream alike
         forced = (options or {}).get("lead_stops", self.lead_stops_arg)
         self.lead_stops = coin if forced is None else bool(forced)
-        self.lead_braking = self.lead_stops  # True until the lead has come to a stop
-        self.steps = 0
+        self.lead_braking, self.steps = self.lead_stops, 0  # the lead brakes until it has stopped
         return self._obs(), {"success": True, "lead_stops": self.lead_stops}
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
-        if a.shape not in ((1,), ()) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be one finite number of shape (1,), got {action!r}")
+        _require(a.shape in ((1,), ()) and np.all(np.isfinite(a)), f"action must be one finite number, got {action!r}")
         a = float(np.clip(a.reshape(-1)[0], -1.0, 1.0))
         self.steps += 1
         self.ego_x += self.dt * self.ego_v  # position uses the old speed
@@ -288,26 +211,12 @@ class CarFollowing(gym.Env):
     def _obs(self):
         return np.array([self.ego_x, self.ego_v, self.lead_x, self.lead_v], np.float32)
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        px = 4  # pixels per metre, road from 0 to 130 m
-        img = np.full((48, 130 * px, 3), 60, np.uint8)
-        img[22:26, :] = 230  # lane marking
-        img[4:44, int(self.sign_x * px):int(self.sign_x * px) + 3] = (255, 255, 0)  # stop sign line
-        for x, colour in ((self.ego_x, (255, 0, 0)), (self.lead_x, (0, 0, 255))):
-            left = int(np.clip(x - 4.5, 0, 125) * px)  # a car is drawn 4.5 m long, ending at its position
-            img[14:34, left:left + int(4.5 * px)] = colour
-        return img
-
 
 def idm_action(obs, headway):
-    """Intelligent Driver Model acceleration for the ego car; `headway` scales the time gap T (the
-    driver's care).
+    """Intelligent Driver Model acceleration, shape (1,); `headway` scales the time gap T (the driver's care).
 
-    s* = s0 + v T headway + v (v - v_lead) / (2 sqrt(a b)),  acc = a (1 - (v / v0)^4 - (s* /
-    gap)^2), gap = lead_x - ego_x - 5; clipped to +-0.99. Returns a float32 array of shape (1,).
-    """
+    s* = s0 + v T headway + v (v - v_lead) / (2 sqrt(a b)), acc = a (1 - (v / v0)^4 - (s* / gap)^2) clipped to
+    +-0.99, where gap = lead_x - ego_x - 5."""
     v0, T, a, b, delta, s0 = 10.0, 1.5, 1.0, 1.0, 4.0, 2.0
     ego_x, v, lead_x, lead_v = (float(x) for x in obs)
     gap = lead_x - ego_x - CarFollowing.crash_dist
@@ -316,38 +225,27 @@ def idm_action(obs, headway):
     return np.array([np.clip(acc, -0.99, 0.99)], np.float32)
 
 
-class NoisyIDM:
-    """IDM driver for data collection: a new headway ~ U(0, 7) each episode (or a fixed one), N(0,
-    0.01^2) noise."""
-
-    def __init__(self, headway=None, noise=0.01):
-        self.fixed_headway, self.noise, self.headway = headway, noise, headway
-
-    def reset(self, rng):
-        self.headway = rng.uniform(0.0, 7.0) if self.fixed_headway is None else self.fixed_headway
-
-    def __call__(self, obs, rng):
-        return (idm_action(obs, self.headway) + rng.normal(0.0, self.noise, 1)).astype(np.float32)
-
-
 def car_following_dataset(num_steps=100_000, seed=0, headway=None):
-    """IDM driving data: a mix of careful and reckless drivers (headway ~ U(0, 7)), or one driver
-    (`headway`)."""
-    return collect_dataset(CarFollowing(), NoisyIDM(headway), num_steps, seed)
+    """IDM drivers with N(0, 0.01^2) action noise: headway ~ U(0, 7) per episode, or one `headway`."""
+    driver = {}
+
+    def policy(obs, rng):
+        if obs[0] == 0.0:  # the ego car starts every episode at x = 0: a new driver
+            driver["headway"] = rng.uniform(0.0, 7.0) if headway is None else headway
+        return (idm_action(obs, driver["headway"]) + rng.normal(0.0, 0.01, 1)).astype(np.float32)
+
+    return collect_dataset(CarFollowing(), policy, num_steps, seed)
 
 
 def car_following_protocol(policy, num_episodes=100):
-    """The planners' evaluation protocol: episode i is seeded with i and its lead stops iff i is
-    even.
+    """The planners' protocol: episode i is seeded with i, its lead stops iff i is even; (returns, crashed).
 
-    `policy(obs) -> action`; it may keep state and have a `reset()` method, called before each
-    episode. Returns (returns, crashed): one float and one bool per episode.
+    `policy(obs) -> action` may have a `reset()` method, called before each episode.
     """
     env, returns, crashed = CarFollowing(), [], []
     for i in range(num_episodes):
         obs, _ = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
-        if hasattr(policy, "reset"):
-            policy.reset()
+        getattr(policy, "reset", lambda: None)()
         total, done = 0.0, False
         while not done:
             obs, r, terminated, truncated, _ = env.step(policy(obs))
@@ -358,35 +256,27 @@ def car_following_protocol(policy, num_episodes=100):
 
 
 # -------------------- FourRooms-v0 ----------------------------------------------------------------
-FOUR_ROOMS_LAYOUT = (
-    "###########",
-    "#....#....#",
-    "#.........#",
-    "#....#....#",
-    "#....#....#",
-    "##.###....#",
-    "#....###.##",
-    "#....#....#",
-    "#.........#",
-    "#....#....#",
-    "###########",
-)
+FOUR_ROOMS_LAYOUT = """
+###########
+#....#....#
+#.........#
+#....#....#
+#....#....#
+##.###....#
+#....###.##
+#....#....#
+#.........#
+#....#....#
+###########""".split()
 
 
 class FourRooms(gym.Env):
-    """Four rooms joined by four doorways; reach the goal. Observation ``[agent_row, agent_col,
-    goal_row, goal_col]``.
+    """Four rooms joined by doorways. Observation ``[agent_row, agent_col, goal_row, goal_col]``; reward 1 and
+    termination on the goal, else 0; truncation after `max_steps` steps."""
 
-    Reward 1 and termination on the goal, 0 otherwise; truncation after `max_steps` steps.
-    """
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
-
-    def __init__(self, max_steps=100, render_mode=None):
-        if max_steps < 1:
-            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
-        _check_render_mode(render_mode)
-        self.max_steps, self.render_mode = max_steps, render_mode
+    def __init__(self, max_steps=100):
+        _require(max_steps >= 1, f"max_steps must be at least 1, got {max_steps}")
+        self.max_steps = max_steps
         self.walls = np.array([[ch == "#" for ch in row] for row in FOUR_ROOMS_LAYOUT])
         self.free_cells = [tuple(int(i) for i in rc) for rc in np.argwhere(~self.walls)]
         self.observation_space = spaces.Box(0.0, 10.0, (4,), np.float32)
@@ -395,12 +285,11 @@ class FourRooms(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         i, j = self.np_random.choice(len(self.free_cells), 2, replace=False)
-        self.agent_cell, self.goal_cell = self.free_cells[i], self.free_cells[j]
-        self.steps = 0
+        self.agent_cell, self.goal_cell, self.steps = self.free_cells[i], self.free_cells[j], 0
         return self._obs(), {"success": False}
 
     def step(self, action):
-        action = _check_discrete(action, 4)
+        action = _checked(action, self.action_space)
         self.steps += 1
         row, col = self.agent_cell[0] + MOVES[action][0], self.agent_cell[1] + MOVES[action][1]
         if not self.walls[row, col]:  # the outer wall keeps every move inside the grid
@@ -425,21 +314,12 @@ class FourRooms(gym.Env):
                     queue.append((r + dr, c + dc))
         return dist
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        grid = np.where(self.walls[..., None], WALL_COLOUR, np.uint8(0)).astype(np.uint8)
-        grid[self.goal_cell] = (0, 200, 0)
-        grid[self.agent_cell] = AGENT_COLOUR
-        return grid.repeat(16, 0).repeat(16, 1)
-
 
 class FourRoomsDriver:
-    """Data policy: per episode, a random walk or (50%) a shortest-path walk that moves at random
-    20% of the time."""
+    """Data policy: per episode a random walk, or (50%) a shortest path with 20% random moves."""
 
     def __init__(self, env):
-        self.env, self.dist_cache, self.greedy = env, {}, False
+        self.dist, self.greedy = {goal: env.distances_to(goal) for goal in env.free_cells}, False
 
     def reset(self, rng):
         self.greedy = bool(rng.random() < 0.5)
@@ -447,17 +327,12 @@ class FourRoomsDriver:
     def __call__(self, obs, rng):
         if not self.greedy or rng.random() < 0.2:
             return int(rng.integers(4))
-        agent, goal = (int(obs[0]), int(obs[1])), (int(obs[2]), int(obs[3]))
-        if goal not in self.dist_cache:
-            self.dist_cache[goal] = self.env.distances_to(goal)
-        dist = self.dist_cache[goal]
-        nxt = [dist[agent[0] + dr, agent[1] + dc] for dr, dc in MOVES]
-        return int(np.argmin([d if d >= 0 else 10**6 for d in nxt]))
+        (r, c), dist = obs[:2].astype(int), self.dist[tuple(int(x) for x in obs[2:])]
+        return int(np.argmin([dist[r + dr, c + dc] if dist[r + dr, c + dc] >= 0 else 10**6 for dr, dc in MOVES]))
 
 
 def four_rooms_dataset(num_steps=100_000, seed=0):
-    """Random-walk and noisy shortest-path episodes on FourRooms-v0 (goals for hindsight
-    relabelling)."""
+    """Random-walk and noisy shortest-path episodes on FourRooms-v0 (for hindsight goals)."""
     env = FourRooms()
     return collect_dataset(env, FourRoomsDriver(env), num_steps, seed)
 
@@ -467,21 +342,18 @@ DATASET_KEYS = ("observations", "actions", "rewards", "next_observations", "term
 
 
 def collect_dataset(env, policy, num_steps, seed=0):
-    """Run `policy(obs, rng) -> action` for `num_steps` steps, resetting at episode ends; D4RL
-    dictionary.
+    """The D4RL dictionary of `num_steps` steps of `policy(obs, rng) -> action`, reset at episode ends.
 
-    If the policy has a `reset(rng)` method it is called at the start of every episode. The last
-    transition is marked as a timeout when the collection cuts an episode short, so `split_episodes`
-    sees it end.
+    A policy's `reset(rng)`, if any, is called as every episode starts. A cut-short last episode ends with a
+    timeout, so that `split_episodes` sees it end.
     """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be at least 1, got {num_steps}")
+    _require(num_steps >= 1, f"num_steps must be at least 1, got {num_steps}")
     rng = np.random.default_rng(seed)
     env.action_space.seed(seed)
     rows = {k: [] for k in DATASET_KEYS}
+    reset = getattr(policy, "reset", lambda rng: None)
     obs, _ = env.reset(seed=seed)
-    if hasattr(policy, "reset"):
-        policy.reset(rng)
+    reset(rng)
     for t in range(num_steps):
         action = policy(obs, rng)
         next_obs, reward, terminated, truncated, _ = env.step(action)
@@ -491,54 +363,36 @@ def collect_dataset(env, policy, num_steps, seed=0):
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
-            if hasattr(policy, "reset"):
-                policy.reset(rng)
-    data = {k: np.asarray(v) for k, v in rows.items()}
-    return _validated(data, "collected data")
+            reset(rng)
+    return _validated({k: np.asarray(v) for k, v in rows.items()}, "collected data")
 
 
 def _validated(data, where):
-    """Check the D4RL keys, lengths and values; return float arrays as float32 and the end flags as
-    bool."""
+    """Check the D4RL keys, lengths and values; float arrays become float32, end flags bool."""
     out = {}
     for k in DATASET_KEYS:
-        if k not in data:
-            raise ValueError(f"{where}: missing key {k!r} (need {', '.join(DATASET_KEYS)})")
+        _require(k in data, f"{where}: missing key {k!r} (need {', '.join(DATASET_KEYS)})")
         v = np.asarray(data[k])
-        if v.dtype.kind not in "biuf":
-            raise ValueError(f"{where}: {k!r} is not numeric (dtype {v.dtype})")
-        if v.ndim == 0 or len(v) != len(data["observations"]):
-            raise ValueError(f"{where}: {k!r} has {v.shape[:1] or 'no'} rows, observations have "
-                             f"{len(data['observations'])}")
-        if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
-            raise ValueError(f"{where}: {k!r} holds non-finite values")
-        if k in ("terminals", "timeouts"):
-            v = v.astype(bool)
+        _require(v.dtype.kind in "biuf", f"{where}: {k!r} is not numeric (dtype {v.dtype})")
+        _require(v.ndim > 0 and len(v) == len(data["observations"]),
+                 f"{where}: {k!r} has {v.shape[:1] or 'no'} rows, observations have {len(data['observations'])}")
+        _require(v.dtype.kind != "f" or np.all(np.isfinite(v)), f"{where}: {k!r} holds non-finite values")
+        v = v.astype(bool) if k in ("terminals", "timeouts") else v
         out[k] = v.astype(np.float32) if v.dtype.kind == "f" else v
     return out
 
 
 def save_dataset(path, data):
-    """Write `data` to `path` (.npz) atomically: a temporary file in the same folder, then a
-    rename."""
+    """Write `data` to `path` (.npz) atomically: a temporary file beside it, then a rename."""
     data = _validated(data, f"dataset for {path}")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    np.savez(path + ".tmp.npz", **data)  # a name ending in .npz, which np.savez keeps as it is
+    os.replace(path + ".tmp.npz", path)
 
 
 def load_dataset(path):
-    """Read a dataset written by `save_dataset` (or any .npz with the D4RL keys); ValueError naming
-    any problem."""
-    if not os.path.isfile(path):
-        raise ValueError(f"dataset file {path!r} does not exist")
+    """Read an .npz with the D4RL keys (e.g. from `save_dataset`); ValueError naming any problem."""
+    _require(os.path.isfile(path), f"dataset file {path!r} does not exist")
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
@@ -548,17 +402,14 @@ def load_dataset(path):
 
 
 def split_episodes(data):
-    """One dictionary per episode, cut after every terminal or timeout (a trailing unfinished piece
-    included)."""
+    """One dictionary per episode, cut after every terminal or timeout (an unfinished tail included)."""
     ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
-    bounds = [0, *ends.tolist()] + ([len(data["terminals"])] if len(ends) == 0 or ends[-1] < len(data["terminals"])
-                                    else [])
+    bounds = np.unique([0, *ends.tolist(), len(data["terminals"])]).tolist()
     return [{k: data[k][a:b] for k in DATASET_KEYS} for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def load_minari(dataset_id):
-    """Convert a Minari dataset (e.g. ``mujoco/hopper/medium-v0``) that is on this machine to the
-    D4RL dictionary."""
+    """The D4RL dictionary of a Minari dataset on this machine (e.g. ``mujoco/hopper/medium-v0``)."""
     try:
         import minari
     except ImportError as e:
@@ -566,13 +417,12 @@ def load_minari(dataset_id):
     try:
         dataset = minari.load_dataset(dataset_id)
     except FileNotFoundError as e:
-        raise ValueError(f"Minari dataset {dataset_id!r} is not on this machine: download it once with "
-                         f"`minari download {dataset_id}` (datasets live in $MINARI_DATASETS_PATH, default "
-                         f"~/.minari/datasets)") from e
+        raise ValueError(f"Minari dataset {dataset_id!r} is not on this machine: download it once with `minari "
+                         f"download {dataset_id}` (into $MINARI_DATASETS_PATH, default ~/.minari/datasets)") from e
     rows = {k: [] for k in DATASET_KEYS}
     for ep in dataset.iterate_episodes():
-        if not isinstance(ep.observations, np.ndarray):
-            raise ValueError(f"Minari dataset {dataset_id!r} has dict or tuple observations; only arrays supported")
+        _require(isinstance(ep.observations, np.ndarray),
+                 f"Minari dataset {dataset_id!r} has dict or tuple observations; only arrays supported")
         for k, v in zip(DATASET_KEYS, (ep.observations[:-1], ep.actions, ep.rewards, ep.observations[1:],
                                        ep.terminations, ep.truncations)):
             rows[k].append(np.asarray(v))
@@ -580,30 +430,14 @@ def load_minari(dataset_id):
 
 
 # -------------------- make_env --------------------------------------------------------------------
-class CheckedActions(gym.ActionWrapper):
-    """Raise a ValueError, naming the space, for an action outside it (Gymnasium's own envs often
-    accept any)."""
-
-    def action(self, action):
-        space = self.action_space
-        if isinstance(space, spaces.Discrete):
-            return _check_discrete(action, space.n)
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != space.shape or not np.all(np.isfinite(a)) or np.any(a < space.low - 1e-6) or \
-                np.any(a > space.high + 1e-6):
-            raise ValueError(f"action {action!r} is outside the action space {space}")
-        return np.clip(a, space.low, space.high).astype(space.dtype)
-
-
 def make_env(env_id, seed=None, **kwargs):
-    """Build a project env or any registered Gymnasium env; with a seed, reset it and seed its
-    action space."""
-    if env_id not in gym.registry:
-        raise ValueError(f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} or a "
-                         f"registered Gymnasium id such as InvertedPendulum-v5, Hopper-v5, Pendulum-v1")
+    """A project env or any registered Gymnasium env; with a seed, reset and its action space seeded."""
+    _require(env_id in gym.registry, f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} "
+             f"or a registered Gymnasium id such as InvertedPendulum-v5, Hopper-v5, Pendulum-v1")
     env = gym.make(env_id, **kwargs)
-    if env_id not in PROJECT_ENV_IDS:  # the project's envs check their actions themselves
-        env = CheckedActions(env)
+    if env_id not in PROJECT_ENV_IDS:  # the project's envs check their own actions; Gymnasium's often don't
+        space = env.action_space
+        env = gym.wrappers.TransformAction(env, lambda action: _checked(action, space), space)
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)

@@ -2,7 +2,8 @@
 
     python benchmarks/envs_figures.py
 
-Each picture is the env's own `render()` output. The printed figures are what a policy has to beat: a random
+HiddenOrderBalls is drawn by its own `render()`; CarFollowing and FourRooms by `car_picture` and
+`rooms_picture` below, from the unwrapped env's state. The printed figures are what a policy has to beat: a random
 policy on each task, and on CarFollowing-v0 the IDM drivers on the planners' evaluation protocol.
 """
 
@@ -46,6 +47,26 @@ def save(img_list, titles, name):
     print(f"wrote docs/envs/{name}")
 
 
+def car_picture(env):
+    """The road from 0 to 130 m at 4 pixels per metre: the ego car red, the lead blue, the sign's line yellow."""
+    px = 4
+    img = np.full((48, 130 * px, 3), 60, np.uint8)
+    img[22:26, :] = 230  # lane marking
+    img[4:44, int(env.sign_x * px):int(env.sign_x * px) + 3] = (255, 255, 0)
+    for x, colour in ((env.ego_x, (255, 0, 0)), (env.lead_x, (0, 0, 255))):
+        left = int(np.clip(x - 4.5, 0, 125) * px)  # a car is drawn 4.5 m long, ending at its position
+        img[14:34, left:left + int(4.5 * px)] = colour
+    return img
+
+
+def rooms_picture(env):
+    """FourRooms at 16 pixels per cell: walls grey, the goal green, the agent red."""
+    grid = np.where(env.walls[..., None], envs.WALL_COLOUR, np.uint8(0)).astype(np.uint8)
+    grid[env.goal_cell] = (0, 200, 0)
+    grid[env.agent_cell] = envs.AGENT_COLOUR
+    return grid.repeat(16, 0).repeat(16, 1)
+
+
 def main():
     os.makedirs(DOCS, exist_ok=True)
     balls = envs.HiddenOrderBalls(num_balls=4, render_mode="rgb_array")
@@ -58,12 +79,12 @@ def main():
          [f"render()\nhidden order: {order}", "observation, view='full' (3x16x16)",
           "view='egocentric' (7x7 cells)"], "hidden_order_balls.png")
 
-    car = envs.CarFollowing(lead_stops=True, render_mode="rgb_array")
+    car = envs.CarFollowing(lead_stops=True)
     obs, _ = car.reset(seed=0)
     frames, titles = [], []
     for t in range(40):
         if t % 13 == 0:
-            frames.append(car.render())
+            frames.append(car_picture(car))
             titles.append(f"t = {t * car.dt:.2f} s (red: ego, blue: lead)")
         obs, *_ = car.step(envs.idm_action(obs, 0.4))
     fig, axes = plt.subplots(len(frames), 1, figsize=(8, 0.9 * len(frames) + 0.4))
@@ -76,9 +97,9 @@ def main():
     plt.close(fig)
     print("wrote docs/envs/car_following.png")
 
-    rooms = envs.FourRooms(render_mode="rgb_array")
+    rooms = envs.FourRooms()
     rooms.reset(seed=0)
-    save([rooms.render()], ["FourRooms-v0 (red: agent, green: goal)"], "four_rooms.png")
+    save([rooms_picture(rooms)], ["FourRooms-v0 (red: agent, green: goal)"], "four_rooms.png")
 
     for n in (2, 4):
         mean = random_return("HiddenOrderBalls-v0", num_balls=n)

@@ -4,7 +4,7 @@
     python benchmarks/hidden_order_memory_probe.py transdreamer runs/bench_transdreamer_balls2_seed0/checkpoint.pt
 
 Drives scripted HiddenOrderBalls episodes (the checkpoint's ball count and view; seeds 20000-...): in the first
-round the expert with memory (envs.hidden_order_expert) discovers the order by trial; once a round
+round the expert with memory (benchmarks/hidden_order_expert.py) discovers the order by trial; once a round
 is complete the order has been seen, and from then on, at each position of the order, the driver steps onto the
 right ball or, with probability 1/2, onto a wrong one (every ball reappears and the round restarts). The model
 filters the real frames and the driver's actions; at each step onto a ball it reads one step of the prior (what
@@ -24,27 +24,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from hidden_order_expert import hidden_order_expert, step_towards  # noqa: E402
 from hidden_order_world_model_diagnostics import load_agent  # noqa: E402
 
 import envs  # noqa: E402
-
-
-def move_towards(u, goal):
-    """The first action of a shortest path from the agent to `goal` around the other visible balls."""
-    blocked = {u.ball_cells[b] for b in range(u.num_balls) if u.visible[b]} - {goal}
-    parents, frontier = {goal: None}, [goal]
-    while frontier and u.agent_cell not in parents:
-        nxt_frontier = []
-        for cell in frontier:
-            for dr, dc in envs.MOVES:
-                nxt = (cell[0] - int(dr), cell[1] - int(dc))
-                if 0 <= nxt[0] < u.size and 0 <= nxt[1] < u.size and nxt not in parents and nxt not in blocked:
-                    parents[nxt] = cell
-                    nxt_frontier.append(nxt)
-        frontier = nxt_frontier
-    step_to = parents.get(u.agent_cell, goal)
-    d_row, d_col = step_to[0] - u.agent_cell[0], step_to[1] - u.agent_cell[1]
-    return (envs.UP if d_row < 0 else envs.DOWN) if d_row else (envs.LEFT if d_col < 0 else envs.RIGHT)
 
 
 @torch.no_grad()
@@ -69,7 +52,7 @@ def probe(algo, path, episodes=100):
     records = []  # (first round?, right?, position, steps since a round was completed, predicted reward)
     for episode in range(episodes):
         obs, _ = env.reset(seed=20_000 + episode)
-        expert = envs.hidden_order_expert(env, memory=True, seed=episode)
+        expert = hidden_order_expert(env, memory=True, seed=episode)
         memory, done, last_round, target = agent.initial_state("cpu"), False, None, None
         while not done:
             if u.rounds == 0:
@@ -81,7 +64,7 @@ def probe(algo, path, episodes=100):
                     wrong = [b for b in range(u.num_balls) if u.visible[b] and b != right]
                     target = int(rng.choice(wrong)) if wrong and rng.random() < 0.5 else right
                 target_cell = u.ball_cells[target]
-                action = move_towards(u, target_cell)
+                action, _ = step_towards(u, target_cell)
             with torch.no_grad():
                 _, state = agent.act(torch.as_tensor(obs)[None], memory, explore=False)
             memory = agent.with_action(state, torch.nn.functional.one_hot(torch.tensor([action]), A).float())

@@ -120,8 +120,10 @@ REFERENCES = os.path.join(DOCS, "envs", "hidden_order_references.csv")
 
 def references(task, episodes=500):
     """{name: (mean return, success)} of the policies an agent is compared with: random actions, and on
-    HiddenOrderBalls the scripted experts without and with memory (envs.hidden_order_expert). HiddenOrderBalls
+    HiddenOrderBalls the scripted experts without and with memory (hidden_order_expert.py). HiddenOrderBalls
     values come from docs/envs/hidden_order_references.csv when `references` has written it."""
+    from hidden_order_expert import hidden_order_expert
+
     import envs
 
     flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
@@ -134,7 +136,7 @@ def references(task, episodes=500):
     out = {"random policy": policy_returns(env, lambda obs: env.action_space.sample(), episodes)}
     if kwargs:
         for name, memory in (("expert without memory", False), ("expert with memory", True)):
-            out[name] = policy_returns(env, envs.hidden_order_expert(env, memory=memory), episodes)
+            out[name] = policy_returns(env, hidden_order_expert(env, memory=memory), episodes)
     return out
 
 

@@ -1,6 +1,7 @@
 """envs.py: every rule of the three tasks, the datasets and make_env, checked by scripted play and hand-stepping."""
 
 import os
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -8,6 +9,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+from hidden_order_expert import hidden_order_expert  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -17,8 +21,8 @@ import envs
     ("HiddenOrderBalls-v0", {}),
     ("HiddenOrderBalls-v0", {"view": "egocentric"}),
     ("HiddenOrderBalls-v0", {"render_mode": "rgb_array"}),
-    ("CarFollowing-v0", {"render_mode": "rgb_array"}),
-    ("FourRooms-v0", {"render_mode": "rgb_array"}),
+    ("CarFollowing-v0", {}),
+    ("FourRooms-v0", {}),
 ])
 def test_check_env(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
@@ -183,7 +187,7 @@ class OrderHidden:
 
 def _expert_episodes(num_balls, memory, episodes):
     env = envs.make_env("HiddenOrderBalls-v0", num_balls=num_balls)
-    policy = envs.hidden_order_expert(OrderHidden(env), memory=memory, seed=0)
+    policy = hidden_order_expert(OrderHidden(env), memory=memory, seed=0)
     returns, successes = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=i)
