@@ -711,8 +711,7 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
     ...) as numpy arrays."""
     obs, _ = env.reset(seed=seed)
     obs = as_obs(obs)
-    frames, actions = [obs], []
-    state = agent.initial_state(device)
+    frames, actions, state = [obs], [], agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
             action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)

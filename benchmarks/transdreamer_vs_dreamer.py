@@ -5,7 +5,8 @@
     python benchmarks/transdreamer_vs_dreamer.py references             # random policy and experts, 2-4 balls
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
-TASK: balls2 / balls3 (HiddenOrderBalls-v0 with 2 or 3 balls, 50 evaluation episodes every 5k steps) or pendulum
+TASK: balls2 / balls3 (HiddenOrderBalls-v0 with 2 balls, 40k steps, or 3 balls, 60k steps at one update per 10
+env steps for both agents; 50 evaluation episodes every 5k steps) or pendulum
 (InvertedPendulum-v5 with the reference's DMC KL setting). Both scripts run at their shared defaults, so a run of
 each is the same experiment. `run` writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and, at the end, copies
 its metrics to docs/{algo}/{task name}_seed{seed}.csv (task names hidden_order_2balls, hidden_order_3balls,
@@ -29,8 +30,9 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs")
 TASKS = {
-    "balls3": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "40000",
-               "--eval-every", "5000", "--eval-episodes", "50"],
+    # 3 balls: 60k steps at one update per 10 (51 replayed steps per env step, the reference's Atari ratio)
+    "balls3": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "60000",
+               "--train-every", "10", "--eval-every", "5000", "--eval-episodes", "50"],
     "balls2": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "2", "--total-steps", "40000",
                "--eval-every", "5000", "--eval-episodes", "50"],
     "pendulum": ["--env-id", "InvertedPendulum-v5", "--total-steps", "20000", "--prefill", "2500",
