@@ -22,9 +22,9 @@ UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])  # (d_row, d_col) per action
 
 
-def _require(ok, message):
-    if not ok:
-        raise ValueError(message)
+def _require(ok, message, *values):
+    if not ok:  # the message is formatted only on failure: the checks run at every env step
+        raise ValueError(message.format(*values) if values else message)
 
 
 def _checked(action, space):
@@ -36,7 +36,7 @@ def _checked(action, space):
         a = np.asarray(action, dtype=np.float64)
         near = np.clip(a, space.low, space.high) if a.shape == space.shape else a
         ok = a.shape == space.shape and bool(np.all(np.abs(a - near) <= 1e-6))  # NaN fails too
-    _require(ok, f"action {action!r} is outside the action space {space}")
+    _require(ok, "action {!r} is outside the action space {}", action, space)
     return int(a) if isinstance(space, spaces.Discrete) else near.astype(space.dtype)
 
 
@@ -71,9 +71,8 @@ class HiddenOrderBalls(gym.Env):
         self._free_cells = [(r, c) for r in range(size) for c in range(size) if (r, c) != self.start_cell]
         _require(self._systematic_placement(self._free_cells) is not None, f"size={size} is too small to place "
                  f"num_balls={num_balls} balls at Manhattan distance >= {MIN_BALL_DISTANCE}")
-        cells = 7 if view == "egocentric" else size
-        self.observation_space = spaces.Box(0, 255, (3, cells * cell_px, cells * cell_px), np.uint8)
-        self.action_space = spaces.Discrete(4)
+        side = (7 if view == "egocentric" else size) * cell_px  # image height and width in pixels
+        self.observation_space, self.action_space = spaces.Box(0, 255, (3, side, side), np.uint8), spaces.Discrete(4)
 
     def _systematic_placement(self, cells):
         """Depth-first search for num_balls cells of `cells` (in their order) at the required spacing."""
@@ -115,7 +114,8 @@ class HiddenOrderBalls(gym.Env):
         action = _checked(action, self.action_space)
         self.steps += 1
         reward = 0.0
-        row, col = (int(x) for x in np.clip(np.add(self.agent_cell, MOVES[action]), 0, self.size - 1))
+        row = int(min(max(self.agent_cell[0] + MOVES[action][0], 0), self.size - 1))
+        col = int(min(max(self.agent_cell[1] + MOVES[action][1], 0), self.size - 1))
         ball = next((b for b in range(self.num_balls) if self.visible[b] and self.ball_cells[b] == (row, col)), None)
         if ball is None:
             self.agent_cell = (row, col)
@@ -191,7 +191,7 @@ class CarFollowing(gym.Env):
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
-        _require(a.shape in ((1,), ()) and np.all(np.isfinite(a)), f"action must be one finite number, got {action!r}")
+        _require(a.shape in ((1,), ()) and np.all(np.isfinite(a)), "action must be one finite number, got {!r}", action)
         a = float(np.clip(a.reshape(-1)[0], -1.0, 1.0))
         self.steps += 1
         self.ego_x += self.dt * self.ego_v  # position uses the old speed
