@@ -11,7 +11,7 @@ expansion 2; SPLT's one model is evaluated with each aggregation over world code
 mean). `run` replaces that method's rows for the seed in docs/trajectory_transformer/car_following.csv (columns
 policy, seed, mean_return, crash_rate, updates, batch_size), with the seed's dataset episodes and the best IDM
 driver beside them; extra flags go to the algorithm's script (e.g. --threads 1). `table` prints mean +- std over
-seeds for every policy.
+seeds for every policy and draws them, each seed a dot, into docs/trajectory_transformer/car_following.png.
 """
 
 import copy
@@ -99,6 +99,34 @@ def table():
         budget = f"{mine[0]['updates']} x {mine[0]['batch_size']}" if mine[0]["updates"] else "-"
         print(f"| {name} | {', '.join(r['seed'] for r in mine)} | {ret.mean():.1f} +- {ret.std():.1f} | "
               f"{crash.mean():.3f} +- {crash.std():.3f} | {budget} |")
+    figure(rows, sorted({r["policy"] for r in rows}, key=lambda n: order.index(n) if n in order else 99))
+
+
+def figure(rows, names):
+    """Mean return and crash rate per policy as bars, each seed a dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {"trajectory_transformer": "Trajectory\nTransformer", "splt_min": "SPLT min\n(robust)",
+              "splt_max": "SPLT max\n(optimistic)", "splt_mean": "SPLT mean", "dataset": "dataset\nepisodes",
+              "idm_best": "best IDM\ndriver"}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for ax, key, title in ((axes[0], "mean_return", "mean return"), (axes[1], "crash_rate", "crash rate")):
+        for i, name in enumerate(names):
+            values = [float(r[key]) for r in rows if r["policy"] == name]
+            ax.bar(i, np.mean(values), color="tab:blue" if name.startswith(("splt", "traj")) else "tab:gray")
+            ax.plot([i] * len(values), values, "k.", ms=6)
+        seeds = [", ".join(r["seed"] for r in rows if r["policy"] == n) for n in names]
+        ax.set_xticks(range(len(names)), [f"{labels.get(n, n)}\nseeds {k}" for n, k in zip(names, seeds)], fontsize=7)
+        ax.set_title(title)
+    fig.suptitle("CarFollowing-v0 at one budget (15k updates x 64, 2 x 64-d), 100 protocol episodes; dots: seeds",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(CSV[:-4] + ".png", dpi=100)
+    plt.close(fig)
+    print(f"wrote {os.path.relpath(CSV[:-4] + '.png')}")
 
 
 if __name__ == "__main__":
