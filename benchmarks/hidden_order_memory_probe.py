@@ -11,7 +11,8 @@ filters the real frames and the driver's actions; at each step onto a ball it re
 imagination sees: h_{t+1} from the history and the action, z ~ p(z | h), 32 samples) and reports the predicted
 reward on right against wrong balls: in the first round (order unknown: a calibrated prior predicts about
 3 / (balls left) on either), and after it by position in the order and by how many steps ago a round was last
-completed. A model that remembers the order predicts about 3 on right balls and 0 on wrong ones after the first
+completed (at the positions where a wrong ball is left, so that right and wrong compare like with
+like). A model that remembers the order predicts about 3 on right balls and 0 on wrong ones after the first
 round; a model without memory cannot tell them apart. Writes the table to
 docs/{algo}/memory_probe_{n}balls_seed{k}.txt when given --save.
 """
@@ -49,6 +50,7 @@ def probe(algo, path, episodes=100):
     module, agent, env, _ = load_agent(algo, path)
     u, A = env.unwrapped, env.action_space.n
     rng = np.random.default_rng(0)
+    torch.manual_seed(0)  # the posterior and prior samples: the same table on every run
     records = []  # (first round?, right?, position, steps since a round was completed, predicted reward)
     for episode in range(episodes):
         obs, _ = env.reset(seed=20_000 + episode)
@@ -98,9 +100,10 @@ def report(records, num_balls):
     row("after the first round (order seen)", lambda r: not r[0])
     for k in range(num_balls):
         row(f"after the first round, position {k + 1} of the order", lambda r, k=k: not r[0] and r[2] == k)
-    for low, high in ((0, 10), (10, 20), (20, 40), (40, 100)):
-        row(f"after the first round, {low}-{high} steps since a round was completed",
-            lambda r, low=low, high=high: not r[0] and low <= r[3] < high)
+    wrong_left = "position 1" if num_balls == 2 else f"positions 1-{num_balls - 1}"
+    for low, high in ((0, 10), (10, 20), (20, 40), (40, 100)):  # only where a wrong ball is left to step onto
+        row(f"after the first round, {wrong_left}, {low}-{high} steps since a round was completed",
+            lambda r, low=low, high=high: not r[0] and r[2] < num_balls - 1 and low <= r[3] < high)
     return "\n".join(lines)
 
 
