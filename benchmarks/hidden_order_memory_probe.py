@@ -11,9 +11,9 @@ filters the real frames and the driver's actions; at each step onto a ball it re
 imagination sees: h_{t+1} from the history and the action, z ~ p(z | h), 32 samples) and reports the predicted
 reward on right against wrong balls: in the first round (order unknown: a calibrated prior predicts about
 3 / (balls left) on either), and after it by position in the order and by how many steps ago a round was last
-completed (at the positions where a wrong ball is left, so that right and wrong compare like with
-like). A model that remembers the order predicts about 3 on right balls and 0 on wrong ones after the first
-round; a model without memory cannot tell them apart. Writes the table to
+completed (only where a wrong ball is left, so that right and wrong compare like with like). A model that
+remembers the order predicts about 3 on right balls and 0 on wrong ones after the first round; a model without
+memory cannot tell them apart. Writes the table to
 docs/{algo}/memory_probe_{n}balls_seed{k}.txt when given --save.
 """
 
