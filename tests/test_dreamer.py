@@ -489,3 +489,163 @@ def test_actor_loss_dynamics_backpropagation_by_hand():
     actor_loss.backward()
     torch.testing.assert_close(feats.grad[:, 0, 0], torch.tensor([0.0, -0.75, -0.75]))
     assert logp.grad is None or torch.count_nonzero(logp.grad) == 0  # no REINFORCE term
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
+# ---------------------------------------------------------------------------------------------------------------
+def _categorical_kl(post, prior, classes):
+    """sum_latents sum_classes q (ln q - ln p), averaged over every other axis: KL(q || p) written out."""
+    lq = torch.log_softmax(post.reshape(*post.shape[:-1], -1, classes), -1)
+    lp = torch.log_softmax(prior.reshape(*prior.shape[:-1], -1, classes), -1)
+    return (lq.exp() * (lq - lp)).sum((-2, -1)).mean()
+
+
+def test_world_model_logs_the_kl_of_the_posterior_from_the_prior():
+    agent, batch = _agent_and_batch()
+    torch.manual_seed(0)
+    _, metrics, states = agent.world_model_loss(batch)
+    hand = _categorical_kl(states["post"], states["prior"], TINY["classes"]).item()
+    reverse = _categorical_kl(states["prior"], states["post"], TINY["classes"]).item()
+    assert abs(hand - reverse) > 1e-3  # the two directions differ here, so the test can tell them apart
+    assert metrics["kl"] == pytest.approx(hand, rel=1e-5)
+
+
+def test_free_nats_clamp_the_batch_mean_not_each_kl():
+    # rows (q, p) = (P, Q) and (Q, Q): KLs 0.51 and 0; mean 0.255 < 0.3 free nats, so the loss is exactly 0.3
+    # (clamping each row first would give (0.51 + 0.3) / 2 = 0.405)
+    post = torch.cat([_logits(POST_P), _logits(PRIOR_P)])
+    prior = torch.cat([_logits(PRIOR_P), _logits(PRIOR_P)])
+    loss, value = dreamer.kl_loss(post, prior, balance=0.8, free=0.3, classes=2)
+    assert value.item() == pytest.approx(HAND_KL / 2, rel=1e-5)
+    assert loss.item() == pytest.approx(0.3, abs=1e-7)
+
+
+class _Logit(torch.nn.Module):
+    """Continuation logit ln 3 (s - 2): sigmoid 0.25, 0.5, 0.75 at s = 1, 2, 3."""
+
+    def forward(self, f):
+        return math.log(3.0) * (f - 2.0)
+
+
+def test_behaviour_loss_reads_the_continuation_at_the_next_state():
+    # the hand agent with d_t = sigmoid(logit(s_{t+1})) = [0.5, 0.75] (gamma 1): R_1 = 3 + 0.75 (0.5 * 6 + 0.5 * 6)
+    # = 7.5, R_0 = 2 + 0.5 (0.5 * 4 + 0.5 * 7.5) = 4.875; weights cumprod([1, d_0]) = [1, 0.5]; advantages
+    # [2.875, 3.5]: loss = -(1 (-0.5 * 2.875 + 0.12) + 0.5 (-1.0 * 3.5 + 0.08)) / 2 = 1.51375.
+    # (d read at s_t: [0.25, 0.5], R_0 = 3.25; weights from d_1: [1, 0.75])
+    agent, feats, logp, ent = _hand_agent(discrete=True)
+    agent.wm.cont = _Logit()
+    actor_loss, critic_loss, metrics = agent.behaviour_loss(None, None, torch.ones(1))
+    assert metrics["imag_return"] == pytest.approx(4.875)
+    assert actor_loss.item() == pytest.approx(1.51375, abs=1e-6)
+    # critic: 0.5 mean_t w_t (s_t - R_t)^2 = 0.5 (1 (1 - 4.875)^2 + 0.5 (2 - 7.5)^2) / 2
+    assert critic_loss.item() == pytest.approx(0.5 * (3.875 ** 2 + 0.5 * 5.5 ** 2) / 2)
+
+
+def test_episode_start_resets_the_previous_action_too():
+    agent, batch = _agent_and_batch()
+    embed = agent.wm.encoder(batch["obs"].flatten(0, 1)).unflatten(0, batch["obs"].shape[:2]).detach()
+    is_first = torch.zeros(embed.shape[:2])
+    is_first[:, 4] = 1.0
+    action = batch["prev_action"].clone()
+    action[:, 4] = torch.eye(4)[2]  # a nonzero action on the reset row must not reach the new episode
+    states = agent.wm.rssm.observe(embed, action, is_first)
+    rssm = agent.wm.rssm
+    with torch.no_grad():  # a fresh start: h_0 = GRU(img_in([0, 0]), 0)
+        fresh = rssm.gru(rssm.img_in(torch.zeros(len(embed), rssm.z_dim + 4)), torch.zeros(len(embed), rssm.deter))
+    torch.testing.assert_close(states["h"][:, 4], fresh)
+
+
+def test_posterior_states_are_samples_not_the_mode():
+    agent, batch = _agent_and_batch()
+    rssm = agent.wm.rssm
+    n = 4000
+    h, z = torch.zeros(n, rssm.deter), torch.zeros(n, rssm.z_dim)
+    embed = torch.randn(1, agent.wm.encoder(batch["obs"][:1, 0]).shape[-1])
+    torch.manual_seed(0)
+    with torch.no_grad():
+        _, z_post, post, _ = rssm.obs_step(h, z, torch.zeros(n, 4), embed.expand(n, -1))
+    probs = torch.softmax(post[0].reshape(rssm.stoch, rssm.classes), -1)
+    freq = z_post.reshape(n, rssm.stoch, rssm.classes).mean(0)
+    assert (freq - probs).abs().max() < 0.03  # one-hot draws at the posterior's probabilities, not its argmax
+
+
+def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
+    calls, act = [], dreamer.Dreamer.act
+
+    def recording(self, obs, state, explore):
+        if explore:  # training steps (evaluation acts with explore=False)
+            calls.append([s.clone() for s in state])
+        return act(self, obs, state, explore)
+
+    monkeypatch.setattr(dreamer.Dreamer, "act", recording)
+    out = dreamer.main(_tiny_main_args(tmp_path))
+    # HiddenOrderBalls episodes are 100 steps: the acting state is the initial (all zeros) one exactly at steps
+    # 0, 100 and 200, and carried (nonzero) on every other step
+    assert len(calls) == 240
+    assert [i for i, s in enumerate(calls) if all(torch.all(x == 0) for x in s)] == [0, 100, 200]
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    # 240 steps and 3 reset rows: the reset rows are 0, 101, 202, with zero actions; every other row a one-hot
+    assert len(replay["obs"]) == 243
+    np.testing.assert_array_equal(np.flatnonzero(replay["is_first"].numpy()), [0, 101, 202])
+    np.testing.assert_array_equal(replay["prev_action"].sum(1).numpy(),
+                                  [0.0 if i in (0, 101, 202) else 1.0 for i in range(243)])
+
+
+def _stub_model_for_cem(agent, continuous):
+    """img_step writes the action into h; reward: action 2 pays 1 (discrete) or -(a - 0.5)^2; always running."""
+    A = agent.act_dim
+
+    def img_step(h, z, action, sample=True):
+        h = torch.zeros_like(h)
+        h[:, :A] = action
+        return h, z, None
+
+    class Head(torch.nn.Module):
+        def __init__(self, fn):
+            super().__init__()
+            self.fn = fn
+
+        def forward(self, f):
+            return self.fn(f)
+
+    agent.wm.rssm.img_step = img_step
+    agent.wm.reward = Head((lambda f: -(f[..., :1] - 0.5) ** 2) if continuous else (lambda f: f[..., 2:3]))
+    agent.wm.cont = Head(lambda f: torch.full_like(f[..., :1], 50.0))
+
+
+def test_cem_planner_finds_the_best_action_of_a_known_model():
+    agent, _ = _agent_and_batch(planner="cem", cem_candidates=64, cem_top=8, cem_iters=4, cem_horizon=3)
+    _stub_model_for_cem(agent, continuous=False)
+    torch.manual_seed(0)
+    h, z = agent.wm.rssm.initial(1, "cpu")
+    torch.testing.assert_close(agent.cem(h, z, explore=False), torch.tensor([[0.0, 0.0, 1.0, 0.0]]))
+    agent, _ = _agent_and_batch("Pendulum-v1", planner="cem", cem_candidates=200, cem_top=20, cem_iters=6,
+                                cem_horizon=3)
+    _stub_model_for_cem(agent, continuous=True)
+    torch.manual_seed(0)
+    h, z = agent.wm.rssm.initial(1, "cpu")
+    assert agent.cem(h, z, explore=False).item() == pytest.approx(0.5, abs=0.05)
+
+
+def test_open_loop_prediction_equals_a_manual_rollout():
+    agent, _ = _agent_and_batch()
+    env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(agent.args))
+    plan = [0, 0, 2, 3, 3, 1, 0, 2, 2]
+    torch.manual_seed(3)
+    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=5, context=4, steps=10, plan=plan)
+    rssm, wm = agent.wm.rssm, agent.wm
+    torch.manual_seed(3)
+    with torch.no_grad():
+        h, z = rssm.initial(1, "cpu")
+        prev, frames = torch.zeros(1, 4), []
+        for t in range(10):  # filter x_0 .. x_3, then the prior's mode with the real actions
+            if t < 4:
+                h, z, _, _ = rssm.obs_step(h, z, prev, wm.encoder(torch.as_tensor(real[t:t + 1])))
+            else:
+                h, z, _ = rssm.img_step(h, z, prev, sample=False)
+            frames.append(wm.decoder(torch.cat([h, z], -1))[0].numpy())
+            prev = torch.eye(4)[plan[t]][None] if t < len(plan) else prev
+    manual = np.clip(np.stack(frames) * 255, 0, 255).astype(np.uint8)
+    assert real.shape == pred.shape == (10, *env.observation_space.shape)
+    np.testing.assert_array_equal(pred, manual)

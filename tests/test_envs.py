@@ -469,3 +469,41 @@ def test_make_env_seeds_reset_and_action_space():
     a, b = envs.make_env("Pendulum-v1", seed=7), envs.make_env("Pendulum-v1", seed=7)
     assert np.array_equal(a.action_space.sample(), b.action_space.sample())
     np.testing.assert_array_equal(a.step(np.zeros(1))[0], b.step(np.zeros(1))[0])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
+# ---------------------------------------------------------------------------------------------------------------
+def test_car_gap_of_exactly_five_metres_is_a_crash():
+    env = _car(0.0, 10.0, 7.5, 0.0, braking=False)
+    obs, r, terminated, truncated, info = env.step(np.array([0.0]))
+    # ego 0 + 0.25 * 10 = 2.5, lead 7.5 (old speed 0): the gap is exactly 5.0 <= 5, a crash
+    assert obs[2] - obs[0] == 5.0
+    assert r == pytest.approx(2.5 - 100) and terminated and not truncated and not info["success"]
+
+
+def test_balls_collected_ball_no_longer_blocks_its_cell():
+    env = _balls_env(order=[0, 1, 2])
+    _walk(env, [U, U, U])  # collect ball 0 at (4, 4): the agent stands on its cell
+    _walk(env, [D])
+    rewards, info = _walk(env, [U])  # back onto the collected ball's cell: an empty cell now
+    assert rewards == [0] and env.agent_cell == (4, 4) and info["progress"] == 1
+    assert env.visible == [False, True, True]
+
+
+def test_memory_probe_labels_match_the_rewards_the_env_pays():
+    # the probe (benchmarks/hidden_order_memory_probe.py) reads "right" as +3 due and "wrong" as 0: on its own
+    # scripted episodes, every labelled step must pay exactly that
+    import hidden_order_memory_probe as probe
+
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=3, view="egocentric")
+    for kwargs in ({}, {"random_share": 0.2, "delay_share": 0.5}):
+        data = probe.drive(env, 30, **kwargs)
+        reward, label = data["reward"], data["label"]
+        for kind, paid in ((probe.RIGHT, 3.0), (probe.CONTROL, 3.0), (probe.WRONG, 0.0), (probe.PAID, 0.0),
+                           (probe.NONE, 0.0)):
+            assert (label == kind).sum() > 0, kind
+            np.testing.assert_array_equal(reward[label == kind], paid)
+        later = ~data["first"].astype(bool)
+        assert (later & (label == probe.RIGHT)).sum() > 0 and (later & (label == probe.WRONG)).sum() > 0
+    assert (data["since"] >= 40).sum() > 0  # the delays put some steps far from the last completed round

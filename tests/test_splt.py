@@ -260,3 +260,33 @@ def test_planning_horizon_stops_at_the_episode_end():
     splt.evaluate(planner, "CarFollowing-v0", episodes=1)
     assert planner.lengths == [3] * 38 + [2, 1]
     assert planner.last_plan[0].shape[1] == 1  # the final plan has one step
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
+# ---------------------------------------------------------------------------------------------------------------
+def test_planner_scores_are_policy_major(monkeypatch):
+    # candidate r = i * W + j: a stub score r makes last_scores[i, j] = 4 i + j (8 policy codes x 4 world codes)
+    model, _, args = _model()
+    monkeypatch.setattr(splt, "plan_score", lambda rewards, gamma: torch.arange(len(rewards), dtype=torch.float32))
+    planner = splt.Planner(model, args, envs.CarFollowing().action_space)
+    planner(envs.CarFollowing().reset(seed=0)[0])
+    torch.testing.assert_close(planner.last_scores, torch.arange(32, dtype=torch.float32).view(8, 4))
+
+
+def test_rollout_score_adds_the_discounted_final_return_to_go():
+    # the world head predicts 0 (z-scored) everywhere; reward mean 1 and value mean 10 de-normalise it, so every
+    # rollout scores 1 + g + g^2 + 10 g^3 with g = 0.99 and horizon 3
+    model, _, args = _model()
+    head = model.world_head[1]
+    torch.nn.init.zeros_(head.weight)
+    torch.nn.init.zeros_(head.bias)
+    model.reward_mean.fill_(1.0)
+    model.value_mean.fill_(10.0)
+    planner = splt.Planner(model, args, envs.CarFollowing().action_space)
+    planner(envs.CarFollowing().reset(seed=0)[0])
+    g = args.gamma
+    assert g == 0.99 and args.horizon == 3
+    hand = 1 + g + g ** 2 + 10 * g ** 3
+    assert hand == pytest.approx(12.67309, abs=1e-5)
+    torch.testing.assert_close(planner.last_scores, torch.full((8, 4), hand))

@@ -328,3 +328,84 @@ def test_planning_horizon_stops_at_the_episode_end():
     assert tt.episode_length(tt.envs.CarFollowing()) == 40
     tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4)
     assert planner.horizons == [3] * 38 + [2, 1]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
+# ---------------------------------------------------------------------------------------------------------------
+def test_a_value_on_a_bin_edge_goes_to_the_upper_bin():
+    disc = tt.Discretizer(np.array([[0.0], [1.0]]), 10, strategy="uniform")  # edges 0, 0.1, ..., 1
+    np.testing.assert_array_equal(disc.encode(np.array([[0.5], [0.0], [0.1], [1.0]]))[:, 0], [5, 0, 1, 9])
+
+
+def test_quantile_bins_read_integer_actions_back_exactly():
+    import gymnasium as gym
+
+    actions = np.repeat(np.arange(4.0), [10, 30, 5, 55])[:, None]  # a skewed discrete action column
+    disc = tt.Discretizer(actions, 16)  # many bins share an edge: each integer must encode to its own
+    space = gym.spaces.Discrete(4)
+    for a in range(4):
+        assert tt.to_env_action(disc.encode(np.array([float(a)]), dims=[0]), disc, [0], space) == a
+
+
+def test_token_weights_put_the_action_weight_on_actions_only():
+    np.testing.assert_array_equal(tt.token_weights(2, 1, 5.0), [1, 1, 5, 1, 1])  # s, s, a, r, V
+
+
+def test_batch_loss_weights_each_prediction_by_its_target_token():
+    # D = 4 (s, a, r, V): tokens 0..4 of a window; targets are tokens 1..4 (dims a, r, V, s), weights [5, 1, 1, 1].
+    # Logits favour the first target by 2 (CE ln(1 + e^-2)), the rest are uniform (CE ln 2): the loss is
+    # (5 ln(1 + e^-2) + 3 ln 2) / 4 = 0.678520 (weights read at the input tokens would give [1, 5, 1, 1])
+    class Stub(torch.nn.Module):
+        D = 4
+
+        def forward(self, x, start, goal=None):
+            logits = torch.zeros(*x.shape, 2)
+            logits[:, 0] = torch.tensor([2.0, 0.0])
+            return logits
+
+    bins = torch.tensor([[1, 0, 1, 1, 0]])
+    loss = tt.batch_loss(Stub(), bins, torch.ones(1, 5), None, torch.as_tensor(tt.token_weights(1, 1, 5.0)))
+    hand = (5 * math.log(1 + math.exp(-2)) + 3 * math.log(2)) / 4
+    assert hand == pytest.approx(0.678520, abs=1e-6)
+    assert loss.item() == pytest.approx(hand, rel=1e-6)
+
+
+def test_plan_scores_expected_reward_plus_discounted_terminal_value(monkeypatch):
+    # horizon 1, 2 bins, gamma 0.5; reward logits ln [0.25, 0.75] over centres [1, 3], value ln [0.5, 0.5] over [2, 6]:
+    # E[r] = 0.25 + 2.25 = 2.5, E[V] = 1 + 3 = 4, score = 2.5 + 0.5 * 4 = 4.5
+    disc = tt.Discretizer.from_state_dict({"edges": torch.tensor(
+        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]], dtype=torch.float64)})
+    args = tt.Args(**{**TINY, "horizon": 1, "beam_width": 1, "n_expand": 1, "n_bins": 2, "gamma": 0.5})
+    following = iter([torch.log(torch.tensor([[0.25, 0.75]])), torch.log(torch.tensor([[0.5, 0.5]])),
+                      torch.zeros(1, 2)])  # after the action token: r's logits, then V's, then s'
+
+    class StubCache:
+        def push(self, *a):
+            pass
+
+        def keep(self, *a):
+            pass
+
+    planner = tt.Planner(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
+    planner.prefix = lambda context, obs, goal=None: (torch.zeros(1, 2), StubCache())
+    planner.step = lambda tokens, cache: next(following)
+    seen = []
+    score = tt.plan_score
+    monkeypatch.setattr(tt, "plan_score", lambda rewards, gamma: seen.append(rewards.clone()) or score(rewards, gamma))
+    planner.plan([], np.zeros(1))
+    torch.testing.assert_close(seen[-1], torch.tensor([[2.5, 4.0]]))
+    assert score(seen[-1], 0.5).item() == pytest.approx(4.5)
+
+
+def test_main_smoke_run_executes_only_valid_actions(tmp_path, monkeypatch):
+    executed, convert = [], tt.to_env_action
+
+    def recording(bins, disc, dims, space):
+        action = convert(bins, disc, dims, space)
+        executed.append(space.contains(action))
+        return action
+
+    monkeypatch.setattr(tt, "to_env_action", recording)
+    tt.main(_tiny_args(tmp_path, dataset="four_rooms", task="goal", strategy="uniform"))
+    assert executed and all(executed)

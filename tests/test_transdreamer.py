@@ -499,3 +499,113 @@ def test_actor_loss_dynamics_backpropagation_by_hand():
     actor_loss.backward()
     torch.testing.assert_close(feats.grad[:, 0, 0], torch.tensor([0.0, -0.75, -0.75]))
     assert logp.grad is None or torch.count_nonzero(logp.grad) == 0  # no REINFORCE term
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
+# ---------------------------------------------------------------------------------------------------------------
+def _categorical_kl(post, prior, classes):
+    """sum_latents sum_classes q (ln q - ln p), averaged over every other axis: KL(q || p) written out."""
+    lq = torch.log_softmax(post.reshape(*post.shape[:-1], -1, classes), -1)
+    lp = torch.log_softmax(prior.reshape(*prior.shape[:-1], -1, classes), -1)
+    return (lq.exp() * (lq - lp)).sum((-2, -1)).mean()
+
+
+def test_world_model_logs_the_kl_of_the_posterior_from_the_prior():
+    agent, batch = _agent_and_batch()
+    torch.manual_seed(0)
+    _, metrics, states = agent.world_model_loss(batch)
+    hand = _categorical_kl(states["post"], states["prior"], TINY["classes"]).item()
+    reverse = _categorical_kl(states["prior"], states["post"], TINY["classes"]).item()
+    assert abs(hand - reverse) > 1e-3
+    assert metrics["kl"] == pytest.approx(hand, rel=1e-5)
+
+
+def test_free_nats_clamp_the_batch_mean_not_each_kl():
+    # rows (q, p) = (P, Q) and (Q, Q): KLs 0.51 and 0, mean 0.255 < 0.3: the loss is exactly 0.3 (not 0.405)
+    post = torch.cat([_logits(POST_P), _logits(PRIOR_P)])
+    prior = torch.cat([_logits(PRIOR_P), _logits(PRIOR_P)])
+    loss, value = td.kl_loss(post, prior, balance=0.8, free=0.3, classes=2)
+    assert value.item() == pytest.approx(HAND_KL / 2, rel=1e-5)
+    assert loss.item() == pytest.approx(0.3, abs=1e-7)
+
+
+class _Logit(torch.nn.Module):
+    """Continuation logit ln 3 (s - 2): sigmoid 0.25, 0.5, 0.75 at s = 1, 2, 3."""
+
+    def forward(self, f):
+        return math.log(3.0) * (f - 2.0)
+
+
+def test_behaviour_loss_reads_the_continuation_at_the_next_state():
+    # d_t = sigmoid(logit(s_{t+1})) = [0.5, 0.75]: R_0 = 4.875, weights [1, 0.5], loss 1.51375 (dreamer.py's case)
+    agent, feats, logp, ent = _hand_agent(discrete=True)
+    agent.wm.cont = _Logit()
+    actor_loss, critic_loss, metrics = agent.behaviour_loss({"cont": torch.ones(1)})
+    assert metrics["imag_return"] == pytest.approx(4.875)
+    assert actor_loss.item() == pytest.approx(1.51375, abs=1e-6)
+    assert critic_loss.item() == pytest.approx(0.5 * (3.875 ** 2 + 0.5 * 5.5 ** 2) / 2)
+
+
+def test_posterior_states_are_samples_not_the_mode():
+    agent, batch = _agent_and_batch()
+    tssm, n = agent.wm.tssm, 4000
+    embed = torch.randn(1, 1, _embed(agent, batch).shape[-1]).expand(n, 1, -1)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        states = tssm.observe(embed, torch.zeros(n, 1, 4), torch.ones(n, 1))
+    probs = torch.softmax(states["post"][0, 0].reshape(tssm.stoch, tssm.classes), -1)
+    freq = states["z"][:, 0].reshape(n, tssm.stoch, tssm.classes).mean(0)
+    assert (freq - probs).abs().max() < 0.03
+
+
+def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
+    agent, batch = _agent_and_batch()
+    history = agent.initial_state("cpu")
+    for t in range(3):
+        obs = batch["obs"][:1, t]
+        torch.manual_seed(t)
+        action, history = agent.act(obs, history, explore=False)
+        torch.manual_seed(t)  # act samples z_t first: the same draw
+        z = agent.wm.tssm.sample(agent.wm.tssm.post_net(agent.wm.encoder(obs)))
+        torch.testing.assert_close(history[:, -1], torch.cat([z, action], -1))
+        assert history.shape[1] == t + 1
+
+
+def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
+    calls, act = [], td.TransDreamer.act
+
+    def recording(self, obs, history, explore):
+        if explore:
+            calls.append(history.shape[1])
+        return act(self, obs, history, explore)
+
+    monkeypatch.setattr(td.TransDreamer, "act", recording)
+    out = td.main(_tiny_main_args(tmp_path))
+    # 100-step episodes: the history is empty exactly at steps 0, 100, 200 and holds min(t, T - 1) tokens at step t
+    assert calls == [min(i % 100, TINY["seq_len"] - 1) for i in range(240)]
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    assert len(replay["obs"]) == 243
+    np.testing.assert_array_equal(np.flatnonzero(replay["is_first"].numpy()), [0, 101, 202])
+    np.testing.assert_array_equal(replay["prev_action"].sum(1).numpy(),
+                                  [0.0 if i in (0, 101, 202) else 1.0 for i in range(243)])
+
+
+def test_open_loop_prediction_equals_the_parallel_context():
+    # the sequential open loop (one token at a time) against the training path: tssm.context over the whole window,
+    # z_t the posterior's mode for t < 3 and the prior's mode of h_t after, h_t from the tokens before t
+    agent, _ = _agent_and_batch()
+    env = envs.make_env("HiddenOrderBalls-v0", **td.env_kwargs(agent.args))
+    plan = [1, 1, 2, 0, 3, 3, 0, 0]
+    real, pred = td.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    tssm, wm, T = agent.wm.tssm, agent.wm, len(plan) + 1
+    with torch.no_grad():
+        actions = torch.cat([torch.zeros(1, 4), torch.eye(4)[plan]])[None]  # prev_action rows
+        first = torch.zeros(1, T)
+        first[0, 0] = 1.0
+        z = tssm.sample(tssm.post_net(wm.encoder(torch.as_tensor(real))), mode=True)[None]
+        for t in range(3, T):
+            z[:, t] = tssm.sample(tssm.prior_net(tssm.context(z, actions, first)["h"][:, t]), mode=True)
+        frames = wm.decoder(torch.cat([tssm.context(z, actions, first)["h"], z], -1))[0].numpy()
+    manual = np.clip(frames * 255, 0, 255).astype(np.uint8)
+    assert np.abs(pred.astype(int) - manual.astype(int)).max() <= 1  # float sums in another order: 1/255 at most

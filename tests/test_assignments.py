@@ -1,0 +1,73 @@
+"""tools/make_assignment.py: blanked functions keep their signature and docstring, and every exercise's grading
+tests fail on the blanked copy (the suite itself shows that they pass on the original)."""
+
+import ast
+import inspect
+import os
+import subprocess
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+import make_assignment as ma  # noqa: E402
+
+ROOT = ma.ROOT
+
+
+def test_blank_keeps_the_signature_decorators_and_docstring():
+    source = ('class A:\n    @staticmethod\n    def f(x, y=2):\n        """Add."""\n        z = x + y\n'
+              '        return z\n\ndef g():\n    return 1\n\n\ndef h():\n    """Keep me."""\n    return 2\n')
+    out = ma.blank(source, ["A.f", "g"])
+    namespace = {}
+    exec(out, namespace)
+    with pytest.raises(NotImplementedError, match="A.f"):
+        namespace["A"].f(1)
+    with pytest.raises(NotImplementedError, match="g: your code"):
+        namespace["g"]()
+    assert namespace["h"]() == 2 and namespace["A"].f.__doc__ == "Add." and namespace["h"].__doc__ == "Keep me."
+    assert "@staticmethod\n    def f(x, y=2):" in out
+    with pytest.raises(ValueError, match="no function 'A.nope'"):
+        ma.blank(source, ["A.nope"])
+
+
+def _selected(test_file, expr):
+    """The test functions of `test_file` that `-k expr` selects (expr: names joined by ' or ')."""
+    tree = ast.parse(open(os.path.join(ROOT, test_file)).read())
+    names = [n.name for n in tree.body if isinstance(n, ast.FunctionDef) and n.name.startswith("test_")]
+    return [n for n in names if any(term.strip().lower() in n.lower() for term in expr.split(" or "))]
+
+
+@pytest.mark.parametrize("name", sorted(ma.ASSIGNMENTS))
+def test_every_exercise_names_real_functions_and_grading_tests(name):
+    script, functions, test_file, expr = ma.ASSIGNMENTS[name]
+    tree = ast.parse(open(os.path.join(ROOT, script)).read())
+    for function in functions:
+        assert ma.find_function(tree, function) is not None, function
+    assert len(_selected(test_file, expr)) >= 3
+    doc = open(os.path.join(ROOT, "docs", "assignments.md")).read()
+    assert f'python -m pytest {test_file} -k "{expr}"' in doc and all(f"`{f}`" in doc for f in functions)
+
+
+CASES = [(name, function) for name, (_, functions, _, _) in sorted(ma.ASSIGNMENTS.items()) for function in functions]
+
+
+@pytest.mark.parametrize("name,function", CASES)
+def test_the_grading_tests_fail_when_the_function_is_blanked(tmp_path, name, function):
+    script, _, test_file, expr = ma.ASSIGNMENTS[name]
+    out = tmp_path / "student"
+    ma.make_assignment(str(out), script, [function])
+    assert "NotImplementedError" in (out / script).read_text()
+    done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file,
+                           "-k", expr], cwd=out, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1, done.stdout[-2000:]  # 1: tests failed (5 would mean none was collected)
+    assert "NotImplementedError" in done.stdout
+
+
+def test_the_command_line_refuses_bad_input(tmp_path):
+    tool = os.path.join(ROOT, "tools", "make_assignment.py")
+    for argv, message in ((["--out", str(tmp_path / "a"), "nope.py", "f"], "SCRIPT"),
+                          (["--out", str(tmp_path / "b"), "dreamer.py", "Nope.f"], "no function")):
+        done = subprocess.run([sys.executable, tool, *argv], capture_output=True, text=True)
+        assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
+    assert inspect.getdoc(ma.make_assignment)

@@ -1,0 +1,219 @@
+"""Plant plausible bugs, one at a time, and check that the grading tests catch each.
+
+    python tools/mutants.py                 # every bug in MUTANTS (about 20-30 minutes on 2 cores)
+    python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
+    python tools/mutants.py --list          # the bugs, without running anything
+
+Each bug is a small text substitution in one module (the text must occur exactly once) together with the test
+file that must catch it. For each, the repository's Python files are copied to a temporary folder, the bug is
+applied there, and that test file runs with `pytest -x`; a failing test means the bug was caught. Prints one line
+per bug and a table (the one on docs/assignments.md) at the end; exits 1 if any bug survived. Not part of CI.
+"""
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+
+# (name, module, old text, new text, test file, what the bug is)
+MUTANTS = [
+    # dreamer.py
+    ("dr-kl-swapped", "dreamer.py", 'kl_loss(states["post"], states["prior"]', 'kl_loss(states["prior"], states["post"]',
+     "test_dreamer.py", "kl_loss(prior, post) at the world-model call site"),
+    ("dr-free-each", "dreamer.py", "latent_dist(p, latent, classes)).mean()",
+     "latent_dist(p, latent, classes)).clamp(min=free).mean()", "test_dreamer.py",
+     "free nats clamp each KL, then average"),
+    ("dr-weights-shift", "dreamer.py", "torch.cat([cont_start[None], discount[:-1]])",
+     "torch.cat([cont_start[None], discount[1:]])", "test_dreamer.py", "actor/critic weights from discount[1:]"),
+    ("dr-cont-at-s_t", "dreamer.py", "torch.sigmoid(self.wm.cont(feats[1:]))", "torch.sigmoid(self.wm.cont(feats[:-1]))",
+     "test_dreamer.py", "continuation read at s_t instead of s_{t+1}"),
+    ("dr-reset-keeps-action", "dreamer.py", "prev_action[:, t] * keep, embed[:, t]", "prev_action[:, t], embed[:, t]",
+     "test_dreamer.py", "the RSSM reset keeps the previous action"),
+    ("dr-acting-state-kept", "dreamer.py", "state, ep_return = agent.initial_state(device), 0.0",
+     "state, ep_return = state, 0.0", "test_dreamer.py", "acting state kept across an episode end"),
+    ("dr-reset-row-not-first", "dreamer.py", "obs, _ = env.reset()\n            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)",
+     "obs, _ = env.reset()\n            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 0.0)", "test_dreamer.py",
+     "reset rows stored with is_first = 0"),
+    ("dr-lambda-v_t", "dreamer.py", "((1 - lambda_) * values[t + 1] + lambda_ * R)",
+     "((1 - lambda_) * values[t] + lambda_ * R)", "test_dreamer.py", "lambda-return bootstraps from v_t"),
+    ("dr-balance-swapped", "dreamer.py", "lhs, rhs = kl(post.detach(), prior), kl(post, prior.detach())",
+     "lhs, rhs = kl(post, prior.detach()), kl(post.detach(), prior)", "test_dreamer.py",
+     "KL balancing gives the posterior the prior's share"),
+    ("dr-baseline-shift", "dreamer.py", "objective = logp * ((returns - value[:-1]) / scale).detach()",
+     "objective = logp * ((returns - value[1:]) / scale).detach()", "test_dreamer.py",
+     "REINFORCE baseline v(s_{t+1}) instead of v(s_t)"),
+    ("dr-posterior-mode", "dreamer.py", "return h, self.sample(post, mode=not sample), post, prior",
+     "return h, self.sample(post, mode=sample), post, prior", "test_dreamer.py",
+     "the posterior's mode where a sample is due"),
+    ("dr-straight-through", "dreamer.py", "+ (probs - probs.detach())  # forward value", "# forward value",
+     "test_dreamer.py", "straight-through sample without the gradient path"),
+    ("dr-cem-worst-elites", "dreamer.py", "elite = actions[score.topk(a.cem_top).indices]",
+     "elite = actions[(-score).topk(a.cem_top).indices]", "test_dreamer.py", "CEM refits to the worst candidates"),
+    ("dr-open-loop-posterior", "dreamer.py", "h, z, _ = wm.rssm.img_step(h, z, prev, sample=False)",
+     "h, z, _ = wm.rssm.img_step(h, z, prev, sample=True)", "test_dreamer.py",
+     "open-loop figure samples the prior instead of its mode"),
+    # transdreamer.py
+    ("td-kl-swapped", "transdreamer.py", 'kl_loss(states["post"], states["prior"]',
+     'kl_loss(states["prior"], states["post"]', "test_transdreamer.py", "kl_loss(prior, post) at the call site"),
+    ("td-free-each", "transdreamer.py", "return td.kl_divergence(dist(q), dist(p)).mean()",
+     "return td.kl_divergence(dist(q), dist(p)).clamp(min=free).mean()",
+     "test_transdreamer.py", "free nats clamp each KL, then average"),
+    ("td-weights-shift", "transdreamer.py", 'torch.cat([start["cont"][None], discount[:-1]])',
+     'torch.cat([start["cont"][None], discount[1:]])', "test_transdreamer.py", "weights from discount[1:]"),
+    ("td-cont-at-s_t", "transdreamer.py", "torch.sigmoid(self.wm.cont(feats[1:]))",
+     "torch.sigmoid(self.wm.cont(feats[:-1]))", "test_transdreamer.py", "continuation read at s_t"),
+    ("td-acting-state-kept", "transdreamer.py", "state, ep_return = agent.initial_state(device), 0.0",
+     "state, ep_return = state, 0.0", "test_transdreamer.py", "acting history kept across an episode end"),
+    ("td-reset-row-not-first", "transdreamer.py",
+     "obs, _ = env.reset()\n            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)",
+     "obs, _ = env.reset()\n            replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 0.0)", "test_transdreamer.py",
+     "reset rows stored with is_first = 0"),
+    ("td-lambda-v_t", "transdreamer.py", "((1 - lambda_) * values[t + 1] + lambda_ * R)",
+     "((1 - lambda_) * values[t] + lambda_ * R)", "test_transdreamer.py", "lambda-return bootstraps from v_t"),
+    ("td-balance-swapped", "transdreamer.py", "lhs, rhs = kl(post.detach(), prior), kl(post, prior.detach())",
+     "lhs, rhs = kl(post, prior.detach()), kl(post.detach(), prior)", "test_transdreamer.py",
+     "KL balancing swapped"),
+    ("td-token-action-lag", "transdreamer.py", "torch.cat([z[:, :-1], prev_action[:, 1:]], -1)",
+     "torch.cat([z[:, :-1], prev_action[:, :-1]], -1)", "test_transdreamer.py",
+     "token [z_t, a_{t-1}] instead of [z_t, a_t]"),
+    ("td-mask-not-causal", "transdreamer.py", "causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()",
+     "causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device)", "test_transdreamer.py",
+     "attention sees the future"),
+    ("td-mask-crosses-episodes", "transdreamer.py", "return (causal & (episode[:, :, None] == episode[:, None, :]))[:, None]",
+     "return causal[None, None].expand(len(is_first), 1, L, L)", "test_transdreamer.py",
+     "attention crosses an episode start"),
+    ("td-history-too-long", "transdreamer.py", "[:, -(self.args.seq_len - 1):]", "[:, -self.args.seq_len:]",
+     "test_transdreamer.py", "acting keeps T tokens, one more than training"),
+    ("td-history-token-z", "transdreamer.py", "torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)",
+     "torch.cat([history, torch.cat([z * 0, action], -1)[:, None]], 1)", "test_transdreamer.py",
+     "the acting history's token drops z_t"),
+    # trajectory_transformer.py
+    ("tt-bin-edge-lower", "trajectory_transformer.py", 'side="right") - 1', 'side="left") - 1',
+     "test_trajectory_transformer.py", "a value on a bin edge goes to the lower bin"),
+    ("tt-weights-at-input", "trajectory_transformer.py", "weights[torch.arange(1, bins.shape[1], device=bins.device)",
+     "weights[torch.arange(0, bins.shape[1] - 1, device=bins.device)", "test_trajectory_transformer.py",
+     "loss weights taken from the input token, not the target"),
+    ("tt-action-weight-on-reward", "trajectory_transformer.py",
+     "[1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0]", "[1.0] * obs_dim + [1.0] * act_dim + [action_weight, 1.0]",
+     "test_trajectory_transformer.py", "action weight placed on the reward token"),
+    ("tt-no-terminal-value", "trajectory_transformer.py", "rewards[:, t], rewards[:, t + 1] = expected",
+     "rewards[:, t] = expected[0]", "test_trajectory_transformer.py", "the plan score drops the terminal value"),
+    ("tt-expectation-dims", "trajectory_transformer.py", "self.disc.centers[-2:]", "self.disc.centers[-3:-1]",
+     "test_trajectory_transformer.py", "reward and value expectations read one dimension off"),
+    ("tt-rtg-includes-r_t", "trajectory_transformer.py",
+     "        values[t] = running\n        running = rewards[t] + gamma * running",
+     "        running = rewards[t] + gamma * running\n        values[t] = running", "test_trajectory_transformer.py",
+     "returns-to-go include r_t"),
+    ("tt-loss-over-all-tokens", "trajectory_transformer.py", "/ mask.sum().clamp(min=1)", "/ mask.numel()",
+     "test_trajectory_transformer.py", "the loss averages over padding too"),
+    ("tt-offsets", "trajectory_transformer.py", "return bins + (positions % D) * n_bins",
+     "return bins + (positions % D) * (n_bins - 1)", "test_trajectory_transformer.py", "token offsets overlap"),
+    ("tt-beam-parent", "trajectory_transformer.py", "parent, token = flat // candidates.shape[1], flat % candidates.shape[1]",
+     "parent, token = flat % len(candidates), flat // len(candidates)", "test_trajectory_transformer.py",
+     "beam search reads parent and token from the wrong axis"),
+    ("tt-cdf-keeps-tail", "trajectory_transformer.py", "return logits.masked_fill((probs <= cut) & below.any(-1, keepdim=True), -1e9)",
+     "return logits.masked_fill((probs < cut) & below.any(-1, keepdim=True), -1e9)", "test_trajectory_transformer.py",
+     "the inverse top-p cut keeps the largest dropped bin"),
+    ("tt-decode-left-edge", "trajectory_transformer.py",
+     "self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)",
+     "self.centers = self.edges[:, :-1].copy()  # (dims, n_bins)", "test_trajectory_transformer.py",
+     "decode returns the left edge, not the midpoint"),
+    # splt.py
+    ("splt-world-major", "splt.py", "plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))",
+     "plan_score(rewards, a.gamma).view(len(self.world_codes), len(self.policy_codes)).T", "test_splt.py",
+     "scores reshaped world-major"),
+    ("splt-no-final-value", "splt.py", "rewards[:, t + 1] = v * m.value_std + m.value_mean",
+     "rewards[:, t + 1] = 0 * v", "test_splt.py", "the rollout score drops the value V_{h-1}"),
+    ("splt-robust-is-max", "splt.py", '"min": lambda r: r.min(1).values', '"min": lambda r: r.max(1).values',
+     "test_splt.py", "the robust choice takes the best world, not the worst"),
+    ("splt-kl-sign", "splt.py", "(1 - p) * F.logsigmoid(-logits) + math.log(2.0)",
+     "(1 - p) * F.logsigmoid(-logits) - math.log(2.0)", "test_splt.py", "Bernoulli KL with -ln 2"),
+    ("splt-bit-order", "splt.py", "((k[:, None] >> torch.arange(n_bits - 1, -1, -1)) & 1)",
+     "((k[:, None] >> torch.arange(n_bits)) & 1)", "test_splt.py", "latent codes with the bits reversed"),
+    ("splt-executed-row", "splt.py", "action = actions[i * len(self.world_codes), 0]", "action = actions[i, 0]",
+     "test_splt.py", "the executed action from the wrong candidate row"),
+    ("splt-rtg-includes-r_t", "splt.py", "        values[t] = running\n        running = rewards[t] + gamma * running",
+     "        running = rewards[t] + gamma * running\n        values[t] = running", "test_splt.py",
+     "returns-to-go include r_t"),
+    # envs.py
+    ("env-crash-strict", "envs.py", "crashed = self.lead_x - self.ego_x <= self.crash_dist",
+     "crashed = self.lead_x - self.ego_x < self.crash_dist", "test_envs.py", "crash test < instead of <="),
+    ("env-collected-collide", "envs.py",
+     "ball = next((b for b in range(self.num_balls) if self.visible[b] and self.ball_cells[b] == (row, col)), None)",
+     "ball = next((b for b in range(self.num_balls) if self.ball_cells[b] == (row, col)), None)", "test_envs.py",
+     "collected balls still collide"),
+    ("env-wrong-keeps-progress", "envs.py", "self.visible, self.progress = [True] * self.num_balls, 0",
+     "self.visible = [True] * self.num_balls", "test_envs.py", "a wrong ball keeps the progress"),
+    ("env-paid-pays-again", "envs.py", "reward = 0.0 if self.paid[self.progress] else 3.0", "reward = 3.0",
+     "test_envs.py", "a position that paid pays again in the same round"),
+    ("env-car-new-speed", "envs.py",
+     "self.ego_x += self.dt * self.ego_v  # position uses the old speed\n"
+     "        self.ego_v = float(np.clip(self.ego_v + self.dt * a, 0.0, self.max_v))",
+     "self.ego_v = float(np.clip(self.ego_v + self.dt * a, 0.0, self.max_v))\n"
+     "        self.ego_x += self.dt * self.ego_v", "test_envs.py", "ego position moved with the new speed"),
+    ("env-split-terminals-only", "envs.py", 'ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1',
+     'ends = np.flatnonzero(data["terminals"]) + 1', "test_envs.py", "episodes not cut at timeouts"),
+]
+
+
+def copy_repo(dest):
+    """The Python sources, tests and settings (no docs, runs or checkpoints)."""
+    for name in os.listdir(ROOT):
+        src = os.path.join(ROOT, name)
+        if name.endswith(".py") or name == "pyproject.toml":
+            shutil.copy(src, dest)
+        elif name in ("tests", "benchmarks"):
+            shutil.copytree(src, os.path.join(dest, name), ignore=shutil.ignore_patterns("__pycache__"))
+
+
+def run_one(mutant, timeout):
+    name, module, old, new, test, _ = mutant
+    with tempfile.TemporaryDirectory() as tmp:
+        copy_repo(tmp)
+        path = os.path.join(tmp, module)
+        text = open(path).read()
+        if text.count(old) != 1:
+            return f"not applied: the text occurs {text.count(old)} times in {module}"
+        open(path, "w").write(text.replace(old, new))
+        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", os.path.join("tests", test)]
+        try:
+            done = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return "caught (timeout)"
+        return "caught" if done.returncode != 0 else "survived"
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", nargs="*", default=[], help="run only the bugs whose name starts with these")
+    p.add_argument("--list", action="store_true", help="print the bugs and exit")
+    p.add_argument("--timeout", type=int, default=600, help="seconds per test-file run")
+    o = p.parse_args()
+    chosen = [m for m in MUTANTS if not o.only or any(m[0].startswith(prefix) for prefix in o.only)]
+    if not chosen:
+        sys.exit(f"--only: no bug name starts with {', '.join(o.only)}")
+    if o.list:
+        for m in chosen:
+            print(f"{m[0]:28s} {m[1]:28s} {m[4]:32s} {m[5]}")
+        return
+    rows = []
+    for m in chosen:
+        start = time.time()
+        verdict = run_one(m, o.timeout)
+        rows.append((m, verdict))
+        print(f"{m[0]:28s} {verdict:10s} ({time.time() - start:.0f} s)", flush=True)
+    print("\n| bug | module | test file | result |\n| --- | --- | --- | --- |")
+    for (name, module, _, _, test, what), verdict in rows:
+        print(f"| {what} (`{name}`) | `{module}` | `tests/{test}` | {verdict} |")
+    caught = sum(v.startswith("caught") for _, v in rows)
+    print(f"\n{caught} of {len(rows)} bugs caught")
+    sys.exit(0 if caught == len(rows) else 1)
+
+
+if __name__ == "__main__":
+    main()
