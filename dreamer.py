@@ -139,7 +139,9 @@ class Args:
     eval_episodes: int = arg(10, "episodes per evaluation (mode actions)")
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
-    resume: str = arg("", "checkpoint path to continue from")
+    resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
+    eval_only: bool = arg(False, "with --resume: run --eval-episodes evaluation episodes of the checkpoint's "
+                                 "model into a new run folder, no training")
     run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -182,6 +184,8 @@ def validate(args):
                          f"InvertedPendulum-v5 or Pendulum-v1")
     if args.env_id == "HiddenOrderBalls-v0" and not 1 <= args.num_balls <= len(envs.BALL_COLOURS):
         raise ValueError(f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    if args.eval_only and not args.resume:
+        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:
@@ -189,7 +193,8 @@ def validate(args):
 
 
 RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
-             "checkpoint_every")  # settings a resumed run may change
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
+PLANNING = ("planner", "cem_horizon", "cem_candidates", "cem_top", "cem_iters")  # --eval-only may change these
 
 
 def check_resume(args):
@@ -200,8 +205,9 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now = dataclasses.asdict(args)
+    free = RESUMABLE + (PLANNING if args.eval_only else ())
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
+              for k, v in now.items() if k not in free and saved.get(k) != v]
     if differ:
         raise ValueError(f"--resume: {args.resume} was trained with other settings: "
                          f"{', '.join(differ)}")
@@ -244,10 +250,9 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed
-    conv up, one conv (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is
-    hard for a deep stack of transposed convolutions; the linear layer puts features on the grid
-    directly.)"""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv (in
+    [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of transposed
+    convolutions; the linear layer puts features on the grid directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -271,8 +276,7 @@ class Decoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or
-    Gaussian)."""
+    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or Gaussian)."""
 
     def __init__(self, embed_dim, act_dim, deter, stoch, classes, hidden, latent):
         super().__init__()
@@ -288,8 +292,7 @@ class RSSM(nn.Module):
         return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.z_dim, device=device)
 
     def sample(self, stats, mode=False):
-        """z from the prior's or posterior's statistics; straight-through one-hot for categorical
-        latents."""
+        """z from the prior's or posterior's statistics; straight-through one-hot for categorical latents."""
         if self.latent == "categorical":
             logits = stats.reshape(*stats.shape[:-1], self.stoch, self.classes)
             if mode:
@@ -307,16 +310,14 @@ class RSSM(nn.Module):
         return h, self.sample(prior, mode=not sample), prior
 
     def obs_step(self, h, z, action, embed, sample=True):
-        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats,
-        prior_stats)."""
+        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats, prior_stats)."""
         h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
         prior = self.prior_net(h)
         post = self.post_net(torch.cat([h, embed], -1))
         return h, self.sample(post, mode=not sample), post, prior
 
     def observe(self, embed, prev_action, is_first):
-        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z,
-        post, prior."""
+        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z, post, prior."""
         B, T = embed.shape[:2]
         h, z = self.initial(B, embed.device)
         out = {"h": [], "z": [], "post": [], "prior": []}
@@ -365,8 +366,7 @@ class WorldModel(nn.Module):
 
 # ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p -
-    sg(p)."""
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
     probs = torch.softmax(logits, -1)
     u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
@@ -380,8 +380,7 @@ def gaussian_stats(stats):
 
 
 def latent_dist(stats, latent, classes):
-    """The distribution over z given the prior's or posterior's statistics (independent over the
-    variables)."""
+    """The distribution over z given the prior's or posterior's statistics (independent over the variables)."""
     if latent == "categorical":
         return td.Independent(td.OneHotCategorical(logits=stats.reshape(*stats.shape[:-1], -1, classes)), 1)
     return td.Independent(td.Normal(*gaussian_stats(stats)), 1)
@@ -407,8 +406,7 @@ def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32
 
 
 def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they
-    are."""
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
     return torch.sign(x) * torch.log1p(x.abs())
 
 
@@ -438,8 +436,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through
-    it)."""
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -492,9 +489,8 @@ class Dreamer(nn.Module):
         return loss, metrics, states
 
     def imagine(self, h, z):
-        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and
-        per-step actions, log-probabilities and entropies (H, N, ...) of the policy at s_0 ..
-        s_{H-1}."""
+        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and per-step actions,
+        log-probabilities and entropies (H, N, ...) of the policy at s_0 .. s_{H-1}."""
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for _ in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
@@ -508,8 +504,7 @@ class Dreamer(nn.Module):
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, h, z, cont_start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no
-        gradient."""
+        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
         a = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(h, z)
@@ -533,23 +528,20 @@ class Dreamer(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300
-        among returns near 1 then costs the regression ln(301) ~ 5.7, not 300), the output itself
-        otherwise."""
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near 1
+        then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
         out = critic(feat).squeeze(-1)
         return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S).
-        Dividing the actor's returns by it keeps the entropy bonus comparable across reward scales,
-        and small returns are not blown up."""
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
+        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
         low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
         self.return_scale.mul_(0.99).add_(0.01 * (high - low))
         return self.return_scale.clamp(min=1.0)
 
     def update(self, batch):
-        """One training step: world model on the batch, then actor and critic from all B*T posterior
-        states."""
+        """One training step: world model on the batch, then actor and critic from all B*T posterior states."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
         if self.args.planner == "actor":
@@ -642,9 +634,8 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero
-        reward at a uniformly random position (a deviation for sparse rewards: the uniform draw
-        rarely holds one)."""
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
+        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
@@ -688,29 +679,29 @@ def env_kwargs(args):
 
 
 def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success'] when the env reports
-    it)."""
-    returns, successes = [], []
-    for i in range(episodes):
-        obs, info = env.reset(seed=seed + i)
-        state, total, done = agent.initial_state(device), 0.0, False
-        while not done:
-            action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
-            obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-            total, done = total + r, terminated or truncated
-        returns.append(total)
-        successes.append(float(info.get("success", False)))
-    return float(np.mean(returns)), float(np.mean(successes))
+    """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
+    one). Seeded on its own and torch's generator restored after, so evaluating never changes training."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        returns, successes = [], []
+        for i in range(episodes):
+            obs, info = env.reset(seed=seed + i)
+            state, total, done = agent.initial_state(device), 0.0, False
+            while not done:
+                action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+                obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+                total, done = total + r, terminated or truncated
+            returns.append(total)
+            successes.append(float(info["success"]) if "success" in info else float("nan"))
+        return float(np.mean(returns)), float(np.mean(successes))
 
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models
-    can be shown the same episode); filter the first `context` frames, then predict the rest open
-    loop (prior only, the episode's real actions). Returns real and predicted observations (steps,
-    ...) as numpy arrays."""
-    obs, _ = env.reset(seed=seed)
-    obs = as_obs(obs)
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
+    same episode); filter the first `context` frames, then predict the rest open loop (prior only, the episode's real
+    actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
+    obs = as_obs(env.reset(seed=seed)[0])
     frames, actions, state = [obs], [], agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
@@ -749,9 +740,8 @@ def save_checkpoint(path, agent, replay, counters, rng):
     state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
              "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
              "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # atomic: a crash never leaves a half-written checkpoint
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
 
 def load_checkpoint(path, agent, replay, rng):
@@ -790,6 +780,17 @@ def main(args):
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
+    if args.eval_only:  # the checkpoint's weights (full or weights-only): --eval-episodes episodes, no training
+        state = torch.load(args.resume, map_location=device, weights_only=True)
+        agent.load_state_dict(state["agent"])
+        step = state.get("counters", {}).get("step", 0)
+        ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
+        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes, run_dir=run_dir)
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(out, f, indent=2)
+        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} evaluation episodes"
+              + ("" if np.isnan(success) else f", success {success:.2f}"), flush=True)
+        return out
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
@@ -848,10 +849,10 @@ def main(args):
                 writer.add_scalar(f"losses/{k}", v, step)
             writer.add_scalar("charts/SPS", sps, step)
             mean_return = np.mean(recent_returns) if recent_returns else float("nan")
-            print(f"step {step} | updates {agent.updates} | return {mean_return:.2f} | "
-                  + " | ".join(f"{k} {v:.2f}" for k, v in pending_eval.items())
-                  + (f" | model {metrics['model_loss']:.2f}" if metrics else "") + f" | {sps:.0f} steps/s",
-                  flush=True)
+            parts = [f"step {step}", f"updates {agent.updates}", f"return {mean_return:.2f}"]
+            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]  # no success: not shown
+            parts += [f"model {metrics['model_loss']:.2f}"] if metrics else []
+            print(" | ".join(parts + [f"{sps:.0f} steps/s"]), flush=True)
             recent_returns, pending_eval = [], {}
         if step % args.checkpoint_every == 0 or step == args.total_steps:
             counters.update(step=step, updates=agent.updates, wall=wall)

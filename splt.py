@@ -106,7 +106,9 @@ class Args:
     eval_episodes: int = arg(100, "evaluation episodes (CarFollowing-v0: the planners' protocol)")
     log_every: int = arg(250, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
-    resume: str = arg("", "checkpoint to continue training from")
+    resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model for --eval-episodes episodes "
+                                 "into a new run folder, no training")
     run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -149,6 +151,8 @@ def validate(args):
             envs.load_dataset(args.dataset)
         except ValueError as e:  # the file's own problem, named by load_dataset
             raise ValueError(f"--dataset: {e}") from None
+    if args.eval_only and not args.resume:
+        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:
@@ -156,7 +160,8 @@ def validate(args):
 
 
 RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
-             "checkpoint_every")  # settings a resumed run may change
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
+PLANNING = ("aggregate", "horizon", "context")  # --eval-only may change these
 
 
 def check_resume(args):
@@ -167,8 +172,9 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now = dataclasses.asdict(args)
+    free = RESUMABLE + (PLANNING if args.eval_only else ())
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
+              for k, v in now.items() if k not in free and saved.get(k) != v]
     if differ:
         raise ValueError(f"--resume: {args.resume} was trained with other settings: "
                          f"{', '.join(differ)}")
@@ -660,11 +666,12 @@ def main(args):
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
         step = state["step"]
-        rng.bit_generator.state = state["rng"]["numpy"]
-        torch.set_rng_state(state["rng"]["torch"])
-        random.setstate(state["rng"]["python"])
+        if not args.eval_only:  # a weights-only checkpoint has no optimiser or generator states
+            opt.load_state_dict(state["opt"])
+            rng.bit_generator.state = state["rng"]["numpy"]
+            torch.set_rng_state(state["rng"]["torch"])
+            random.setstate(state["rng"]["python"])
 
     dataset = args.dataset.replace("/", "_")
     run_dir = args.run_dir or f"runs/splt__{dataset}__{args.seed}__{int(time.time())}"
@@ -685,7 +692,7 @@ def main(args):
 
     model.train()
     start, step0, totals, row = time.time(), step, [], {}
-    for step in range(step0 + 1, args.train_steps + 1):
+    for step in range(step0 + 1, (step0 if args.eval_only else args.train_steps) + 1):  # eval-only: none
         for group in opt.param_groups:
             group["lr"] = learning_rate(step - 1, args)
         batch, valid = windows.sample(args.batch_size, rng)
@@ -718,7 +725,9 @@ def main(args):
         model.eval()
         planner = Planner(model, args, envs.make_env(env_id).action_space, device)
         t0 = time.time()
-        returns, crashed, n_steps = evaluate(planner, env_id, args.eval_episodes)
+        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes from any checkpoint
+            torch.manual_seed(args.seed)
+            returns, crashed, n_steps = evaluate(planner, env_id, args.eval_episodes)
         result.update(eval_return=float(np.mean(returns)), eval_crash_rate=float(np.mean(crashed)),
                       eval_seconds=time.time() - t0, eval_steps=n_steps, eval_episodes=len(returns))
         log.writerow({"step": result["step"], "eval_return": result["eval_return"],
@@ -737,6 +746,10 @@ def parse_args(argv=None):
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
+        if field.type is bool or field.type == "bool":
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                                action=argparse.BooleanOptionalAction)
+            continue
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
         parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
                             help=help_, metavar=kind.__name__.upper())

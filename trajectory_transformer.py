@@ -124,7 +124,9 @@ class Args:
     eval_episodes: int = arg(100, "evaluation episodes")
     log_every: int = arg(200, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
-    resume: str = arg("", "checkpoint to continue training from")
+    resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model for --eval-episodes episodes "
+                                 "into a new run folder, no training")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -168,6 +170,8 @@ def validate(args):
             envs.load_dataset(args.dataset)
         except ValueError as e:  # the file's own problem, named by load_dataset
             raise ValueError(f"--dataset: {e}") from None
+    if args.eval_only and not args.resume:
+        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:
@@ -175,7 +179,8 @@ def validate(args):
 
 
 RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
-             "checkpoint_every")  # settings a resumed run may change
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
+PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")  # --eval-only may change these
 
 
 def check_resume(args):
@@ -186,11 +191,15 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now = dataclasses.asdict(args)
+    free = RESUMABLE + (PLANNING if args.eval_only else ())
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
+              for k, v in now.items() if k not in free and saved.get(k) != v]
     if differ:
         raise ValueError(f"--resume: {args.resume} was trained with other settings: "
                          f"{', '.join(differ)}")
+    if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
+        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "
+                         f"{saved['context'] + saved['horizon']} transitions {args.resume} was trained on")
 
 
 # ------------------------------------------------- tokens -----------------------------------------
@@ -740,7 +749,11 @@ def main(args):
     joined = np.concatenate(episodes + goal_rows)
     disc = Discretizer(joined, args.n_bins, args.strategy)  # goal cells share the state dims' bins
     windows = Windows(episodes, disc, length, goals)
-    model = GPT(D, args.n_bins, length * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
+    trained = length  # --eval-only may plan shorter than the model's windows
+    if args.eval_only:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+        trained = saved["context"] + saved["horizon"]
+    model = GPT(D, args.n_bins, trained * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
                 goal_dim=len(goal_dims) if goal_dims else 0).to(device)
     opt = make_optimizer(model, args)
     weights = torch.as_tensor(token_weights(obs_dim, act_dim, args.action_weight), device=device)
@@ -748,11 +761,12 @@ def main(args):
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
         disc, step = Discretizer.from_state_dict(state["disc"]), state["step"]
-        rng.bit_generator.state = state["rng"]["numpy"]
-        torch.set_rng_state(state["rng"]["torch"])
-        random.setstate(state["rng"]["python"])
+        if not args.eval_only:  # a weights-only checkpoint has no optimiser or generator states
+            opt.load_state_dict(state["opt"])
+            rng.bit_generator.state = state["rng"]["numpy"]
+            torch.set_rng_state(state["rng"]["torch"])
+            random.setstate(state["rng"]["python"])
         windows = Windows(episodes, disc, length, goals)
 
     dataset = args.dataset.replace("/", "_")
@@ -774,7 +788,7 @@ def main(args):
 
     model.train()
     start, step0, losses = time.time(), step, []
-    for step in range(step0 + 1, args.train_steps + 1):
+    for step in range(step0 + 1, (step0 if args.eval_only else args.train_steps) + 1):  # eval-only: none
         for group in opt.param_groups:
             group["lr"] = learning_rate(step - 1, args)
         batch = windows.sample(args.batch_size, rng)
@@ -805,7 +819,9 @@ def main(args):
         model.eval()
         planner = Planner(model, disc, args, obs_dim, act_dim, device)
         t0 = time.time()
-        returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
+        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes from any checkpoint
+            torch.manual_seed(args.seed)
+            returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
         result.update(eval_return=float(np.mean(returns)), eval_success=float(np.mean(successes)),
                       eval_seconds=time.time() - t0, eval_episodes=len(returns), eval_steps=n_steps)
         log.writerow({"step": step, "eval_return": result["eval_return"],
@@ -823,6 +839,10 @@ def parse_args(argv=None):
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
+        if field.type is bool or field.type == "bool":
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                                action=argparse.BooleanOptionalAction)
+            continue
         kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
         parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
                             help=help_, metavar=kind.__name__.upper())

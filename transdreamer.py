@@ -125,7 +125,9 @@ class Args:
     eval_episodes: int = arg(10, "episodes per evaluation (mode actions)")
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
-    resume: str = arg("", "checkpoint path to continue from")
+    resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
+    eval_only: bool = arg(False, "with --resume: run --eval-episodes evaluation episodes of the checkpoint's "
+                                 "model into a new run folder, no training")
     run_dir: str = arg("", "output folder (default runs/transdreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -169,6 +171,8 @@ def validate(args):
                          f"InvertedPendulum-v5 or Pendulum-v1")
     if args.env_id == "HiddenOrderBalls-v0" and not 1 <= args.num_balls <= len(envs.BALL_COLOURS):
         raise ValueError(f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    if args.eval_only and not args.resume:
+        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
     if args.resume and not os.path.isfile(args.resume):
         raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:
@@ -176,7 +180,7 @@ def validate(args):
 
 
 RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
-             "checkpoint_every")  # settings a resumed run may change
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
 
 
 def check_resume(args):
@@ -231,10 +235,9 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed
-    conv up, one conv (in [0, 1] units); vectors: an MLP. (Placing a small object from a code is
-    hard for a deep stack of transposed convolutions; the linear layer puts features on the grid
-    directly.)"""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv (in
+    [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of transposed
+    convolutions; the linear layer puts features on the grid directly.)"""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -268,8 +271,7 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
     def forward(self, x, allowed, past=None):
-        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S
-        - L, hs)."""
+        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S - L, hs)."""
         B, L, d = x.shape
         q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
                    for t in self.qkv(self.ln_1(x)).split(d, 2))
@@ -301,8 +303,7 @@ class TSSM(nn.Module):
         return z.flatten(-2)
 
     def transformer(self, tokens, pos, allowed, cache=None):
-        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L,
-        d), cache."""
+        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L, d), cache."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
             x, present = block(x, allowed, None if cache is None else cache[i])
@@ -318,8 +319,7 @@ class TSSM(nn.Module):
         return {**states, "z": z, "post": post, "prior": self.prior_net(states["h"])}
 
     def context(self, z, prev_action, is_first):
-        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its
-        tokens."""
+        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its tokens."""
         B, T = z.shape[:2]
         tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t] for t < T - 1
         pos = torch.arange(T - 1, device=z.device).expand(B, -1)
@@ -329,8 +329,7 @@ class TSSM(nn.Module):
 
 
 def episode_mask(is_first):
-    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one
-    episode."""
+    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one episode."""
     episode = is_first.cumsum(1)  # episode index of each step inside the window
     L = is_first.shape[1]
     causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()
@@ -374,8 +373,7 @@ class WorldModel(nn.Module):
 
 # ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p -
-    sg(p)."""
+    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
     probs = torch.softmax(logits, -1)
     u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
@@ -402,8 +400,7 @@ def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
 
 
 def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they
-    are."""
+    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
     return torch.sign(x) * torch.log1p(x.abs())
 
 
@@ -433,8 +430,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through
-    it)."""
+    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -469,8 +465,7 @@ class TransDreamer(nn.Module):
         self.opts[name].step()
 
     def world_model_loss(self, batch):
-        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics,
-        states)."""
+        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics, states)."""
         a, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
@@ -488,9 +483,8 @@ class TransDreamer(nn.Module):
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
-        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real
-        history and its keys and values in `states` (the first C = T - 1 - H tokens: all a start can
-        see)."""
+        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and its keys
+        and values in `states` (the first C = T - 1 - H tokens: all a start can see)."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -547,8 +541,7 @@ class TransDreamer(nn.Module):
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no
-        gradient."""
+        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
         a = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(start)
@@ -571,23 +564,20 @@ class TransDreamer(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300
-        among returns near 1 then costs the regression ln(301) ~ 5.7, not 300), the output itself
-        otherwise."""
+        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near 1
+        then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
         out = critic(feat).squeeze(-1)
         return symexp(out) if self.args.symlog_critic else out
 
     def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S).
-        Dividing the actor's returns by it keeps the entropy bonus comparable across reward scales,
-        and small returns are not blown up."""
+        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
+        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
         low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
         self.return_scale.mul_(0.99).add_(0.01 * (high - low))
         return self.return_scale.clamp(min=1.0)
 
     def update(self, batch, rng):
-        """One training step: world model on the batch, then actor and critic from K imagined
-        starts."""
+        """One training step: world model on the batch, then actor and critic from K imagined starts."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
         with torch.no_grad():  # the context as the updated transformer sees it (the reference re-runs it too)
@@ -613,9 +603,8 @@ class TransDreamer(nn.Module):
 
     @torch.no_grad()
     def act(self, obs, history, explore):
-        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens;
-        choose a_t (1, A) and return it with the history extended by [z_t, a_t] (the last T - 1
-        kept)."""
+        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t (1, A)
+        and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
         tssm = self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training (also in evaluation)
         h = self.history_state(history)
@@ -624,8 +613,7 @@ class TransDreamer(nn.Module):
         return action, torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)[:, -(self.args.seq_len - 1):]
 
     def history_state(self, history):
-        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n =
-        0."""
+        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n = 0."""
         n = history.shape[1]
         if n == 0:
             return torch.zeros(1, self.args.deter, device=history.device)
@@ -654,9 +642,8 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero
-        reward at a uniformly random position (a deviation for sparse rewards: the uniform draw
-        rarely holds one)."""
+        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
+        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
@@ -700,29 +687,29 @@ def env_kwargs(args):
 
 
 def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success'] when the env reports
-    it)."""
-    returns, successes = [], []
-    for i in range(episodes):
-        obs, info = env.reset(seed=seed + i)
-        state, total, done = agent.initial_state(device), 0.0, False
-        while not done:
-            action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
-            obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-            total, done = total + r, terminated or truncated
-        returns.append(total)
-        successes.append(float(info.get("success", False)))
-    return float(np.mean(returns)), float(np.mean(successes))
+    """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
+    one). Seeded on its own and torch's generator restored after, so evaluating never changes training."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        returns, successes = [], []
+        for i in range(episodes):
+            obs, info = env.reset(seed=seed + i)
+            state, total, done = agent.initial_state(device), 0.0, False
+            while not done:
+                action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+                obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+                total, done = total + r, terminated or truncated
+            returns.append(total)
+            successes.append(float(info["success"]) if "success" in info else float("nan"))
+        return float(np.mean(returns)), float(np.mean(successes))
 
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models
-    can be shown the same episode); encode the first `context` frames (posterior), then predict the
-    rest open loop (prior modes fed back as tokens, the episode's real actions). Returns real and
-    predicted observations."""
-    obs, _ = env.reset(seed=seed)
-    obs = as_obs(obs)
+    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
+    same episode); encode the first `context` frames (posterior), then predict the rest open loop (prior modes fed
+    back as tokens, the episode's real actions). Returns real and predicted observations."""
+    obs = as_obs(env.reset(seed=seed)[0])
     frames, actions, state = [obs], [], agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
@@ -762,9 +749,8 @@ def save_checkpoint(path, agent, replay, counters, rng):
     state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
              "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
              "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # atomic: a crash never leaves a half-written checkpoint
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
 
 def load_checkpoint(path, agent, replay, rng):
@@ -803,6 +789,17 @@ def main(args):
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
+    if args.eval_only:  # the checkpoint's weights (full or weights-only): --eval-episodes episodes, no training
+        state = torch.load(args.resume, map_location=device, weights_only=True)
+        agent.load_state_dict(state["agent"])
+        step = state.get("counters", {}).get("step", 0)
+        ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
+        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes, run_dir=run_dir)
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(out, f, indent=2)
+        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} evaluation episodes"
+              + ("" if np.isnan(success) else f", success {success:.2f}"), flush=True)
+        return out
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
@@ -861,10 +858,10 @@ def main(args):
                 writer.add_scalar(f"losses/{k}", v, step)
             writer.add_scalar("charts/SPS", sps, step)
             mean_return = np.mean(recent_returns) if recent_returns else float("nan")
-            print(f"step {step} | updates {agent.updates} | return {mean_return:.2f} | "
-                  + " | ".join(f"{k} {v:.2f}" for k, v in pending_eval.items())
-                  + (f" | model {metrics['model_loss']:.2f}" if metrics else "") + f" | {sps:.0f} steps/s",
-                  flush=True)
+            parts = [f"step {step}", f"updates {agent.updates}", f"return {mean_return:.2f}"]
+            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]  # no success: not shown
+            parts += [f"model {metrics['model_loss']:.2f}"] if metrics else []
+            print(" | ".join(parts + [f"{sps:.0f} steps/s"]), flush=True)
             recent_returns, pending_eval = [], {}
         if step % args.checkpoint_every == 0 or step == args.total_steps:
             counters.update(step=step, updates=agent.updates, wall=wall)

@@ -1,6 +1,8 @@
 """Render docs/envs.md's pictures of the three environments (docs/envs/*.png) and print reference returns.
 
-    python benchmarks/envs_figures.py
+    python benchmarks/envs_figures.py [--update-docs]
+
+Writes runs/docs/envs/*.png; with --update-docs, the committed docs/envs/*.png instead.
 
 HiddenOrderBalls is drawn by its own `render()`; CarFollowing and FourRooms by `car_picture` and
 `rooms_picture` below, from the unwrapped env's state. The printed figures are what a policy has to beat: a random
@@ -19,7 +21,8 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 
-DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "envs")
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+DOCS = os.path.join(ROOT, "runs", "docs", "envs")  # main(): docs/envs with --update-docs
 
 
 def random_return(env_id, episodes=50, **kwargs):
@@ -44,7 +47,7 @@ def save(img_list, titles, name):
     fig.tight_layout()
     fig.savefig(os.path.join(DOCS, name), dpi=100)
     plt.close(fig)
-    print(f"wrote docs/envs/{name}")
+    print(f"wrote {os.path.join(DOCS, name)}")
 
 
 def car_picture(env):
@@ -95,7 +98,7 @@ def main():
     fig.tight_layout()
     fig.savefig(os.path.join(DOCS, "car_following.png"), dpi=100)
     plt.close(fig)
-    print("wrote docs/envs/car_following.png")
+    print(f"wrote {os.path.join(DOCS, 'car_following.png')}")
 
     rooms = envs.FourRooms()
     rooms.reset(seed=0)
@@ -112,4 +115,8 @@ def main():
 
 
 if __name__ == "__main__":
+    if sys.argv[1:] not in ([], ["--update-docs"]):
+        sys.exit(__doc__)
+    if sys.argv[1:] == ["--update-docs"]:
+        DOCS = os.path.join(ROOT, "docs", "envs")
     main()

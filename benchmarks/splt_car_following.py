@@ -1,6 +1,6 @@
 """SPLT on CarFollowing-v0: robust (min), optimistic (max) and mean plan choice, beside TT and the best IDM driver.
 
-    python benchmarks/splt_car_following.py [--skip-tt] [--checkpoint PATH] [extra splt.py flags]
+    python benchmarks/splt_car_following.py [--skip-tt] [--checkpoint PATH] [--update-docs] [extra splt.py flags]
 
 Trains splt.py once on car_following_dataset(100_000) (IDM drivers with headway ~ U(0, 7)), then evaluates the
 same model on the planners' protocol (100 episodes, episode i seeded with i, the lead stops iff i is even) with
@@ -8,7 +8,8 @@ each way of aggregating over world codes. Also trains the Trajectory Transformer
 --skip-tt), times the cached planner against one that recomputes both decoders for every token, and writes
 docs/splt/car_following.png (gap to the lead over time in a stop episode where the optimistic choice crashes,
 if any, and in a go episode, min vs max) and docs/splt/car_following.csv (the table). `--checkpoint PATH`
-evaluates a trained run's checkpoint instead of training (its training throughput is then not printed).
+evaluates a trained run's checkpoint instead of training (its training throughput is then not printed). The
+figure and table go to runs/docs/splt/; --update-docs writes the committed copies in docs/splt/ instead.
 """
 
 import copy
@@ -82,7 +83,9 @@ def episode_trace(planner, seed, lead_stops):
 
 
 def main():
-    argv = [a for a in sys.argv[1:] if a != "--skip-tt"]
+    argv = [a for a in sys.argv[1:] if a not in ("--skip-tt", "--update-docs")]
+    out_dir = os.path.join(ROOT, *([] if "--update-docs" in sys.argv else ["runs"]), "docs", "splt")
+    os.makedirs(out_dir, exist_ok=True)
     checkpoint = argv.pop(argv.index("--checkpoint") + 1) if "--checkpoint" in argv else None
     argv = [a for a in argv if a != "--checkpoint"]
     if checkpoint:
@@ -121,7 +124,7 @@ def main():
     print("| --- | --- | --- |")
     for name, ret, crash in rows:
         print(f"| {name} | {ret:.1f} | {crash:.2f} |")
-    with open(os.path.join(ROOT, "docs", "splt", "car_following.csv"), "w", newline="") as f:
+    with open(os.path.join(out_dir, "car_following.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["policy", "mean_return", "crash_rate"])
         w.writerows([(n, round(float(r), 2), round(float(c), 3)) for n, r, c in rows])
@@ -155,8 +158,8 @@ def main():
         ax.legend()
     axes[0].set_ylabel("gap to the lead (m)")
     fig.tight_layout()
-    fig.savefig(os.path.join(ROOT, "docs", "splt", "car_following.png"), dpi=100)
-    print("wrote docs/splt/car_following.png and docs/splt/car_following.csv")
+    fig.savefig(os.path.join(out_dir, "car_following.png"), dpi=100)
+    print(f"wrote {out_dir}/car_following.png and car_following.csv")
 
 
 if __name__ == "__main__":

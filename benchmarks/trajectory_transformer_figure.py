@@ -1,11 +1,12 @@
 """Draw a trained Trajectory Transformer driving CarFollowing-v0 beside the best IDM driver.
 
-    python benchmarks/trajectory_transformer_figure.py runs/<car-following run>/checkpoint.pt
+    python benchmarks/trajectory_transformer_figure.py runs/<car-following run>/checkpoint.pt [--update-docs]
 
 Loads the checkpoint of a `trajectory_transformer.py` run on `car_following` or `car_following_idm` (offline RL
 or imitation), drives one episode in which the lead stops (seed 0) and one in which it drives on (seed 1) with
 the run's planner, and draws the ego's speed and its gap to the lead over time beside IDM with headway 0.4 (the
-best driver in the data): docs/trajectory_transformer/{task}.png. Prints the planner's time per environment step.
+best driver in the data): runs/docs/trajectory_transformer/{task}.png (--update-docs: the committed copy in
+docs/). Prints the planner's time per environment step.
 """
 
 import os
@@ -88,14 +89,20 @@ def main(path):
     axes[1, 1].legend(fontsize=7)
     fig.suptitle(f"Trajectory Transformer, {args.task} on {args.dataset} ({args.train_steps} updates)", fontsize=9)
     fig.tight_layout()
-    out = os.path.join(os.path.dirname(__file__), "..", "docs", "trajectory_transformer", f"{args.task}.png")
+    root = os.path.join(os.path.dirname(__file__), "..", *([] if UPDATE_DOCS else ["runs"]), "docs")
+    out = os.path.join(root, "trajectory_transformer", f"{args.task}.png")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
     fig.savefig(out, dpi=110)
-    print(f"wrote docs/trajectory_transformer/{args.task}.png")
+    print(f"wrote {out}")
     print(f"planning: {np.mean(seconds) * 1000:.0f} ms per environment step ({len(seconds)} steps, "
           f"{torch.get_num_threads()} torch threads)")
 
 
+UPDATE_DOCS = False
+
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    UPDATE_DOCS = "--update-docs" in sys.argv
+    argv = [a for a in sys.argv[1:] if a != "--update-docs"]
+    if len(argv) != 1:
         sys.exit(__doc__)
-    main(sys.argv[1])
+    main(argv[0])

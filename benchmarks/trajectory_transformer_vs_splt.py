@@ -11,7 +11,8 @@ expansion 2; SPLT's one model is evaluated with each aggregation over world code
 mean). `run` replaces that method's rows for the seed in docs/trajectory_transformer/car_following.csv (columns
 policy, seed, mean_return, crash_rate, updates, batch_size), with the seed's dataset episodes and the best IDM
 driver beside them; extra flags go to the algorithm's script (e.g. --threads 1). `table` prints mean +- std over
-seeds for every policy and draws them, each seed a dot, into docs/trajectory_transformer/car_following.png.
+seeds for every policy and draws them, each seed a dot, into docs/trajectory_transformer/car_following.png. Both
+read and write runs/docs/trajectory_transformer/ unless given --update-docs (then the committed copies in docs/).
 """
 
 import copy
@@ -24,7 +25,8 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import envs  # noqa: E402
 
-CSV = os.path.join(os.path.dirname(__file__), "..", "docs", "trajectory_transformer", "car_following.csv")
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+CSV = os.path.join(ROOT, "runs", "docs", "trajectory_transformer", "car_following.csv")  # docs/ with --update-docs
 FIELDS = ["policy", "seed", "mean_return", "crash_rate", "updates", "batch_size"]
 SHARED = ["--dataset", "car_following", "--dataset-steps", "100000", "--n-layer", "2", "--n-embd", "64",
           "--n-head", "4", "--batch-size", "64", "--train-steps", "15000", "--horizon", "5", "--context", "5",
@@ -130,6 +132,10 @@ def figure(rows, names):
 
 
 if __name__ == "__main__":
+    if "--update-docs" in sys.argv:
+        sys.argv.remove("--update-docs")
+        CSV = os.path.join(ROOT, "docs", "trajectory_transformer", "car_following.csv")
+    os.makedirs(os.path.dirname(CSV), exist_ok=True)
     if len(sys.argv) >= 3 and sys.argv[1] == "run":
         run(sys.argv[2], sys.argv[3:])
     elif sys.argv[1:] == ["table"]:

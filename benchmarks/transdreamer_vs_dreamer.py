@@ -5,6 +5,9 @@
     python benchmarks/transdreamer_vs_dreamer.py references             # random policy and experts, 2-4 balls
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
+Every command writes (and `plot` reads) runs/docs/, the layout of docs/; add --update-docs to refresh the committed
+copies in docs/ instead. Below, docs/ stands for either.
+
 TASK: balls2 / balls3 (HiddenOrderBalls-v0 with 2 balls, 40k steps, or 3 balls, 60k steps at one update per 10
 env steps for both agents; 50 evaluation episodes every 5k steps) or pendulum
 (InvertedPendulum-v5 with the reference's DMC KL setting). Both scripts run at their shared defaults, so a run of
@@ -28,7 +31,8 @@ import shutil
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-DOCS = os.path.join(os.path.dirname(__file__), "..", "docs")
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+DOCS = os.path.join(ROOT, "runs", "docs")  # what every command writes (and plot reads); docs/ with --update-docs
 TASKS = {
     # 3 balls: 60k steps at one update per 10 (51 replayed steps per env step, the reference's Atari ratio)
     "balls3": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "60000",
@@ -118,6 +122,7 @@ def policy_returns(env, policy, episodes, seed=10_000):
 
 
 REFERENCES = os.path.join(DOCS, "envs", "hidden_order_references.csv")
+COMMITTED_REFERENCES = os.path.join(ROOT, "docs", "envs", "hidden_order_references.csv")
 
 
 def references(task, episodes=500):
@@ -130,8 +135,9 @@ def references(task, episodes=500):
 
     flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
     kwargs = {"num_balls": int(flags["--num-balls"])} if "--num-balls" in flags else {}
-    if kwargs and os.path.isfile(REFERENCES):
-        rows = [r for r in csv.DictReader(open(REFERENCES)) if int(r["balls"]) == kwargs["num_balls"]]
+    saved = next((f for f in (REFERENCES, COMMITTED_REFERENCES) if os.path.isfile(f)), None)
+    if kwargs and saved:
+        rows = [r for r in csv.DictReader(open(saved)) if int(r["balls"]) == kwargs["num_balls"]]
         if rows:
             return {r["policy"]: (float(r["mean_return"]), float(r["success"])) for r in rows}
     env = envs.make_env(flags["--env-id"], seed=0, **kwargs)
@@ -216,7 +222,7 @@ def plot(task, tag=""):
     fig.tight_layout()
     out = os.path.join("transdreamer", f"{TASK_NAMES[task]}{'_' + tag if tag else ''}.png")
     fig.savefig(os.path.join(DOCS, out), dpi=110)
-    print(f"wrote docs/{out}")
+    print(f"wrote {os.path.join(DOCS, out)}")
 
 
 def scripted_plan(env, seed, steps=40):
@@ -272,6 +278,12 @@ def frames(task, seed=0):
 
 
 if __name__ == "__main__":
+    if "--update-docs" in sys.argv:  # the committed figures and tables change only with this flag
+        sys.argv.remove("--update-docs")
+        DOCS = os.path.join(ROOT, "docs")
+        REFERENCES = COMMITTED_REFERENCES
+    for sub in ("envs", "dreamer", "transdreamer"):
+        os.makedirs(os.path.join(DOCS, sub), exist_ok=True)
     if len(sys.argv) >= 4 and sys.argv[1] == "run":
         run(sys.argv[2], sys.argv[3], sys.argv[4:])
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "plot":

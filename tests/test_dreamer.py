@@ -649,3 +649,41 @@ def test_open_loop_prediction_equals_a_manual_rollout():
     manual = np.clip(np.stack(frames) * 255, 0, 255).astype(np.uint8)
     assert real.shape == pred.shape == (10, *env.observation_space.shape)
     np.testing.assert_array_equal(pred, manual)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# evaluation from a checkpoint
+# ---------------------------------------------------------------------------------------------------------------
+def _losses(run_dir):
+    return [r["model_loss"] for r in csv.DictReader(open(os.path.join(run_dir, "metrics.csv")))]
+
+
+def test_training_is_the_same_however_often_it_evaluates(tmp_path):
+    a = dreamer.main(_tiny_main_args(tmp_path / "a", eval_every=80, eval_episodes=2))
+    b = dreamer.main(_tiny_main_args(tmp_path / "b", eval_every=240))
+    assert _losses(a["run_dir"]) == _losses(b["run_dir"]) and a["model_loss"] == b["model_loss"]
+
+
+def test_eval_only_evaluates_a_checkpoint_with_other_planning_flags(tmp_path, capsys):
+    out = dreamer.main(_tiny_main_args(tmp_path / "train"))
+    ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    before = open(ckpt, "rb").read()
+    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2)
+    first = dreamer.main(args)
+    assert first["step"] == 240 and np.isfinite(first["eval_return"]) and first["eval_episodes"] == 2
+    assert dreamer.main(args)["eval_return"] == first["eval_return"]  # seeded evaluation: the same episodes
+    assert open(ckpt, "rb").read() == before and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
+    assert os.path.isfile(os.path.join(args.run_dir, "eval.json"))
+    weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds: the agent's weights and the args
+    state = torch.load(ckpt, weights_only=True)
+    torch.save({"agent": state["agent"], "args": state["args"]}, weights_only)
+    cem = dreamer.main(_tiny_main_args(tmp_path / "cem", resume=weights_only, eval_only=True, eval_episodes=1,
+                                       planner="cem", cem_candidates=16, cem_top=4, cem_iters=2, cem_horizon=3))
+    assert np.isfinite(cem["eval_return"])
+    argv = ["--resume", ckpt, "--eval-only", "--deter", "64"]
+    with pytest.raises(SystemExit):
+        dreamer.parse_args(argv)
+    assert "--deter 32 (now 64)" in capsys.readouterr().err  # a flag that changes the model stays refused
+    with pytest.raises(SystemExit):
+        dreamer.parse_args(["--eval-only"])
+    assert "--eval-only needs --resume" in capsys.readouterr().err

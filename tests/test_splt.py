@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -290,3 +291,24 @@ def test_rollout_score_adds_the_discounted_final_return_to_go():
     hand = 1 + g + g ** 2 + 10 * g ** 3
     assert hand == pytest.approx(12.67309, abs=1e-5)
     torch.testing.assert_close(planner.last_scores, torch.full((8, 4), hand))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# evaluation from a checkpoint
+# ---------------------------------------------------------------------------------------------------------------
+def test_eval_only_compares_min_and_max_from_one_model(tmp_path, capsys):
+    out = splt.main(_tiny_args(tmp_path / "train"))
+    ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    state = torch.load(ckpt, weights_only=True)
+    weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds
+    torch.save({"model": state["model"], "args": state["args"], "step": state["step"]}, weights_only)
+    results = {}
+    for aggregate in ("min", "max"):
+        args = _tiny_args(tmp_path / aggregate, resume=weights_only, eval_only=True, aggregate=aggregate, horizon=2)
+        results[aggregate] = splt.main(args)
+        assert results[aggregate]["step"] == 20 and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
+    again = splt.main(_tiny_args(tmp_path / "again", resume=weights_only, eval_only=True, horizon=2))
+    assert again["eval_return"] == results["min"]["eval_return"]  # seeded: the same episodes and plans
+    with pytest.raises(SystemExit):
+        splt.parse_args(["--resume", ckpt, "--eval-only", "--n-embd", "32"])
+    assert "--n-embd 16 (now 32)" in capsys.readouterr().err

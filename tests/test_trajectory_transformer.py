@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -409,3 +410,19 @@ def test_main_smoke_run_executes_only_valid_actions(tmp_path, monkeypatch):
     monkeypatch.setattr(tt, "to_env_action", recording)
     tt.main(_tiny_args(tmp_path, dataset="four_rooms", task="goal", strategy="uniform"))
     assert executed and all(executed)
+
+
+def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, capsys):
+    out = tt.main(_tiny_args(tmp_path / "train", task="offline_rl"))
+    ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    first = tt.main(_tiny_args(tmp_path / "a", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
+    again = tt.main(_tiny_args(tmp_path / "b", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
+    assert first["step"] == 40 and first["eval_return"] == again["eval_return"]
+    assert not os.path.exists(os.path.join(tmp_path / "a" / "run", "checkpoint.pt"))
+    for argv, message in ((["--horizon", "3"], "must fit in the 4 transitions"), (["--n-bins", "8"], "--n-bins 16")):
+        with pytest.raises(SystemExit):
+            tt.parse_args(["--resume", ckpt, "--eval-only", "--n-bins", "16", "--context", "2", "--horizon", "2",
+                           "--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--dropout", "0", "--dataset-steps",
+                           "1500", "--batch-size", "16", "--train-steps", "40", "--warmup", "5", "--beam-width", "4",
+                           *argv])
+        assert message in capsys.readouterr().err

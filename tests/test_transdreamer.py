@@ -609,3 +609,29 @@ def test_open_loop_prediction_equals_the_parallel_context():
         frames = wm.decoder(torch.cat([tssm.context(z, actions, first)["h"], z], -1))[0].numpy()
     manual = np.clip(frames * 255, 0, 255).astype(np.uint8)
     assert np.abs(pred.astype(int) - manual.astype(int)).max() <= 1  # float sums in another order: 1/255 at most
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# evaluation from a checkpoint
+# ---------------------------------------------------------------------------------------------------------------
+def _losses(run_dir):
+    return [r["model_loss"] for r in csv.DictReader(open(os.path.join(run_dir, "metrics.csv")))]
+
+
+def test_training_is_the_same_however_often_it_evaluates(tmp_path):
+    a = td.main(_tiny_main_args(tmp_path / "a", eval_every=80, eval_episodes=2))
+    b = td.main(_tiny_main_args(tmp_path / "b", eval_every=240))
+    assert _losses(a["run_dir"]) == _losses(b["run_dir"]) and a["model_loss"] == b["model_loss"]
+
+
+def test_eval_only_evaluates_a_checkpoint_without_training(tmp_path, capsys):
+    out = td.main(_tiny_main_args(tmp_path / "train"))
+    ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2)
+    first = td.main(args)
+    assert first["step"] == 240 and np.isfinite(first["eval_return"])
+    assert td.main(args)["eval_return"] == first["eval_return"]
+    assert not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
+    with pytest.raises(SystemExit):
+        td.parse_args(["--resume", ckpt, "--eval-only", "--n-layer", "3"])
+    assert "--n-layer 2 (now 3)" in capsys.readouterr().err

@@ -1,0 +1,30 @@
+"""Benchmarks write their figures and tables under runs/; only --update-docs touches the committed copies in docs/."""
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+def _digests(folder):
+    return {name: hashlib.sha256(open(os.path.join(folder, name), "rb").read()).hexdigest()
+            for name in sorted(os.listdir(folder))}
+
+
+def test_a_benchmark_writes_runs_and_leaves_docs_untouched(tmp_path):
+    shutil.copytree(os.path.join(ROOT, "benchmarks"), tmp_path / "benchmarks")
+    shutil.copy(os.path.join(ROOT, "envs.py"), tmp_path)
+    shutil.copytree(os.path.join(ROOT, "docs", "envs"), tmp_path / "docs" / "envs")
+    before = _digests(tmp_path / "docs" / "envs")
+    done = subprocess.run([sys.executable, "benchmarks/envs_figures.py"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert _digests(tmp_path / "docs" / "envs") == before
+    assert {"hidden_order_balls.png", "car_following.png", "four_rooms.png"} <= set(
+        os.listdir(tmp_path / "runs" / "docs" / "envs"))
+    done = subprocess.run([sys.executable, "benchmarks/envs_figures.py", "--nope"], cwd=tmp_path, capture_output=True,
+                          text=True)
+    assert done.returncode == 1 and "update-docs" in done.stderr  # unknown flags: the usage, not a traceback
