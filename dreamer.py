@@ -98,11 +98,11 @@ def flag(name):
 class Args:
     env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
     num_balls: int = arg(2, "HiddenOrderBalls-v0 only: balls in the hidden order")
-    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full")
+    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent) | full")
     seed: int = arg(0, "seeds random, numpy, torch, the env and its action space")
     device: str = arg("auto", "auto | cpu | cuda")
     total_steps: int = arg(40_000, "environment steps")
-    prefill: int = arg(5_000, "random-policy steps before training starts")
+    prefill: int = arg(5_000, "random-policy replay rows before training (env steps + a reset row per episode)")
     pretrain: int = arg(100, "updates on the prefill data before the agent acts")
     train_every: int = arg(5, "environment steps per update")
     batch_size: int = arg(16, "sequences per update (B)")
@@ -176,7 +176,7 @@ def validate(args):
         if getattr(args, name) not in allowed:
             raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
                              f"got {getattr(args, name)!r}")
-    if args.cem_top > args.cem_candidates:  # the RSSM's own constraints
+    if args.cem_top > args.cem_candidates:  # the elites are a subset of the candidates
         raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates "
                          f"({args.cem_candidates})")
     if args.env_id not in gym.registry:
@@ -386,7 +386,7 @@ def latent_dist(stats, latent, classes):
     return td.Independent(td.Normal(*gaussian_stats(stats)), 1)
 
 
-def kl_loss(post, prior, balance=0.8, free=1.0, latent="categorical", classes=32):
+def kl_loss(post, prior, balance=0.8, free=0.0, latent="categorical", classes=16):
     """KL balancing with free nats (DreamerV2, eq. 2 and section 2.2):
 
         loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)),
@@ -512,7 +512,7 @@ class Dreamer(nn.Module):
             discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, N)
             value = self.value(self.target_critic, feats)  # v(s_0 .. s_H): (H+1, N)
             returns = lambda_return(reward, value, discount, a.lambda_)  # (H, N)
-            # weight_t = P(episode still running at s_t) = c_start * d_0 * ... * d_{t-1}
+            # weight_t = c_start * d_0 * ... * d_{t-1}: gamma^t times the chance that s_t is reached
             weight = torch.cumprod(torch.cat([cont_start[None], discount[:-1]]), 0).detach()
             scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
             if self.discrete:  # REINFORCE with the target critic as baseline
@@ -863,17 +863,21 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                     epilog="example: python dreamer.py --env-id CartPole-v1 --total-steps 20000\n"
+                                            "docs: docs/dreamer.md",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
             parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
                                 action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, metavar=kind.__name__.upper())
+            help_ += "" if field.default == "" else f" (default: {field.default})"
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
+                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
+                                kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

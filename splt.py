@@ -113,6 +113,9 @@ class Args:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
+CHOICES = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
+
+
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
     for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
@@ -134,8 +137,7 @@ def validate(args):
     if min(args.warmup, args.weight_decay, args.beta, args.action_weight) < 0 or args.lr <= 0:
         raise ValueError("--lr must be positive; --warmup, --weight-decay, --beta and "
                          "--action-weight non-negative")
-    choices = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
-    for name, allowed in choices.items():
+    for name, allowed in CHOICES.items():
         if getattr(args, name) not in allowed:
             raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
                              f"got {getattr(args, name)!r}")
@@ -742,17 +744,21 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                     epilog="example: python splt.py --resume CHECKPOINT --eval-only --aggregate max\n"
+                                            "docs: docs/splt.md",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
             parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
                                 action=argparse.BooleanOptionalAction)
-            continue
-        kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                            help=help_, metavar=kind.__name__.upper())
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+            help_ += "" if field.default == "" else f" (default: {field.default})"
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
+                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
+                                kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

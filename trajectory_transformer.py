@@ -131,6 +131,10 @@ class Args:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
+CHOICES = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
+           "decode": ("beam", "sample"), "device": ("auto", "cpu", "cuda")}
+
+
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
     for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens",
@@ -146,10 +150,7 @@ def validate(args):
         raise ValueError("--gamma must be in [0, 1], --cdf-act and --dropout in [0, 1)")
     if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0:
         raise ValueError("--lr must be positive, --warmup and --weight-decay non-negative")
-    choices = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
-               "decode": ("beam", "sample"),
-               "device": ("auto", "cpu", "cuda")}
-    for name, allowed in choices.items():
+    for name, allowed in CHOICES.items():
         if getattr(args, name) not in allowed:
             raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
                              f"got {getattr(args, name)!r}")
@@ -835,17 +836,21 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                     epilog="example: python trajectory_transformer.py --task imitation\n"
+                                            "docs: docs/trajectory_transformer.md",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
             parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
                                 action=argparse.BooleanOptionalAction)
-            continue
-        kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-        parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                            help=help_, metavar=kind.__name__.upper())
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
+            help_ += "" if field.default == "" else f" (default: {field.default})"
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
+                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
+                                kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

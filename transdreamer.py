@@ -85,11 +85,11 @@ def flag(name):
 class Args:
     env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
     num_balls: int = arg(2, "HiddenOrderBalls-v0 only: balls in the hidden order")
-    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent, the paper's) | full")
+    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent) | full")
     seed: int = arg(0, "seeds random, numpy, torch, the env and its action space")
     device: str = arg("auto", "auto | cpu | cuda")
     total_steps: int = arg(40_000, "environment steps")
-    prefill: int = arg(5_000, "random-policy steps before training starts")
+    prefill: int = arg(5_000, "random-policy replay rows before training (env steps + a reset row per episode)")
     pretrain: int = arg(100, "updates on the prefill data before the agent acts")
     train_every: int = arg(5, "environment steps per update")
     batch_size: int = arg(16, "sequences per update (B)")
@@ -380,7 +380,7 @@ def straight_through_sample(logits):
     return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: exactly one-hot
 
 
-def kl_loss(post, prior, balance=0.8, free=1.0, classes=32):
+def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
     """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and
     p(z_t | h_t)):
 
@@ -872,17 +872,21 @@ def main(args):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                     epilog="example: python transdreamer.py --num-balls 3 --train-every 10\n"
+                                            "docs: docs/transdreamer.md",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
             parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
                                 action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, metavar=kind.__name__.upper())
+            help_ += "" if field.default == "" else f" (default: {field.default})"
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
+                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
+                                kind.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)
