@@ -339,14 +339,12 @@ def four_rooms_dataset(num_steps=100_000, seed=0):
 
 # -------------------- Offline datasets (D4RL format) ----------------------------------------------
 DATASET_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+FLAT_KEYS = ("rewards", "terminals", "timeouts")  # one number per row
 
 
 def collect_dataset(env, policy, num_steps, seed=0):
-    """The D4RL dictionary of `num_steps` steps of `policy(obs, rng) -> action`, reset at episode ends.
-
-    A policy's `reset(rng)`, if any, is called as every episode starts. A cut-short last episode ends with a
-    timeout, so that `split_episodes` sees it end.
-    """
+    """The D4RL dictionary of `num_steps` steps of `policy(obs, rng) -> action`, reset at episode ends; a policy's
+    `reset(rng)`, if any, is called as every episode starts. A cut-short last episode ends with a timeout."""
     _require(num_steps >= 1, f"num_steps must be at least 1, got {num_steps}")
     rng = np.random.default_rng(seed)
     env.action_space.seed(seed)
@@ -373,6 +371,8 @@ def _validated(data, where):
     for k in DATASET_KEYS:
         _require(k in data, f"{where}: missing key {k!r} (need {', '.join(DATASET_KEYS)})")
         v = np.asarray(data[k])
+        v = v.reshape(-1) if k in FLAT_KEYS and v.ndim == 2 and v.shape[1] == 1 else v  # D4RL writes some as (N, 1)
+        _require(k not in FLAT_KEYS or v.ndim == 1, f"{where}: {k!r} must have shape (N,) or (N, 1), got {v.shape}")
         _require(v.dtype.kind in "biuf", f"{where}: {k!r} is not numeric (dtype {v.dtype})")
         _require(v.ndim > 0 and len(v) == len(data["observations"]),
                  f"{where}: {k!r} has {v.shape[:1] or 'no'} rows, observations have {len(data['observations'])}")

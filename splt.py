@@ -60,6 +60,7 @@ import random
 import time
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -145,6 +146,13 @@ def validate(args):
     if args.dataset != "car_following" and not from_file:
         raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, "
                          f"got {args.dataset!r}")
+    if args.env_id:  # found now, not after training
+        if args.env_id not in gym.registry:
+            raise ValueError(f"--env-id: unknown environment id {args.env_id!r}")
+        space = envs.make_env(args.env_id).action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"--env-id: SPLT plans continuous actions; {args.env_id} has a {type(space).__name__} "
+                             f"action space")
     if args.dataset == "car_following" and args.env_id not in ("", "CarFollowing-v0"):
         raise ValueError("--env-id: the built-in dataset car_following is evaluated in its own "
                          "env, CarFollowing-v0; --env-id is for PATH.npz or minari:ID")

@@ -73,6 +73,7 @@ import random
 import time
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -159,6 +160,8 @@ def validate(args):
     if args.dataset not in builtin and not from_file:
         raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing "
                          f".npz file, got {args.dataset!r}")
+    if args.env_id and args.env_id not in gym.registry:  # found now, not after training
+        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}")
     own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
            "four_rooms": "FourRooms-v0"}
     if args.dataset in own and args.env_id not in ("", own[args.dataset]):

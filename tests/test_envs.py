@@ -507,3 +507,14 @@ def test_memory_probe_labels_match_the_rewards_the_env_pays():
         later = ~data["first"].astype(bool)
         assert (later & (label == probe.RIGHT)).sum() > 0 and (later & (label == probe.WRONG)).sum() > 0
     assert (data["since"] >= 40).sum() > 0  # the delays put some steps far from the last completed round
+
+
+def test_datasets_accept_column_shaped_scalars():
+    # D4RL writes some rewards, terminals and timeouts as (N, 1): the same episodes as (N,), or a one-line error
+    flat = _tiny_dataset()
+    column = {k: v[:, None] if k in ("rewards", "terminals", "timeouts") else v for k, v in flat.items()}
+    a, b = envs.split_episodes(envs._validated(flat, "flat")), envs.split_episodes(envs._validated(column, "column"))
+    assert len(a) == len(b) and all(np.array_equal(x[k], y[k]) for x, y in zip(a, b) for k in envs.DATASET_KEYS)
+    bad = dict(flat, rewards=np.zeros((len(flat["rewards"]), 2)))
+    with pytest.raises(ValueError, match="'rewards' must have shape"):
+        envs._validated(bad, "file")

@@ -312,3 +312,13 @@ def test_eval_only_compares_min_and_max_from_one_model(tmp_path, capsys):
     with pytest.raises(SystemExit):
         splt.parse_args(["--resume", ckpt, "--eval-only", "--n-embd", "32"])
     assert "--n-embd 16 (now 32)" in capsys.readouterr().err
+
+
+def test_a_mistyped_or_discrete_env_is_refused_before_training(tmp_path, capsys):
+    path = str(tmp_path / "cartpole.npz")
+    env = envs.make_env("CartPole-v1")
+    envs.save_dataset(path, envs.collect_dataset(env, lambda obs, rng: int(rng.integers(2)), 200))
+    for env_id, message in (("Nope-v0", "unknown environment id 'Nope-v0'"), ("CartPole-v1", "Discrete action space")):
+        with pytest.raises(SystemExit):
+            splt.parse_args(["--dataset", path, "--env-id", env_id])
+        assert "--env-id: " in (err := capsys.readouterr().err) and message in err

@@ -426,3 +426,11 @@ def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, ca
                            "1500", "--batch-size", "16", "--train-steps", "40", "--warmup", "5", "--beam-width", "4",
                            *argv])
         assert message in capsys.readouterr().err
+
+
+def test_a_mistyped_env_is_refused_before_training(tmp_path, capsys):
+    path = str(tmp_path / "cars.npz")
+    tt.envs.save_dataset(path, tt.envs.car_following_dataset(200, seed=0))
+    with pytest.raises(SystemExit):
+        tt.parse_args(["--dataset", path, "--env-id", "CarFolowing-v0"])
+    assert "--env-id: unknown environment id 'CarFolowing-v0'" in capsys.readouterr().err
