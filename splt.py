@@ -47,6 +47,12 @@ Deviations from the paper and the reference code:
  - Smaller default sizes (2 layers of 64-d, batch 64) than the paper's (4 of 128-d, 8 heads, batch
    256: `--n-layer 4 --n-embd 128 --n-head 8 --batch-size 256`), so that training takes minutes on a
    laptop CPU.
+ - Found in a line-by-line reading, none measured alone: each encoder's logits come from one Linear
+   on the token mean (the reference: separate weights for s and a tokens); the decoder heads have no
+   per-token-type layer and the world heads are one Linear; planning sees 5 past transitions plus
+   the current state and trains on windows of 10 (the reference: 4 plus the current, windows of 9);
+   the state loss includes an episode's last step (masked in the reference); the KL in nats makes
+   the effective beta 0.69x the reference's in bits; the defaults see about 4x fewer samples.
 Docs and results: docs/splt.md.
 """
 

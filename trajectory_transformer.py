@@ -60,6 +60,16 @@ Deviations from the paper and the reference code:
    reference replaces that reward with the penalty, -100 on D4RL).
  - Quantile bins share the rare crash reward of the car data with the slowest driving (bin 0 decodes
    to -49.6 where the crash pays -99): the planner sees a blurred penalty.
+ - Found in a line-by-line reading; none measured alone unless said: plans stop at the episode's end
+   (the reference's `plan.py` always plans `horizon` steps; only the SPLT authors stop: changes the
+   last H - 1 plans of an episode); no cropping of the model's input while planning, so it sees all
+   `--context` transitions and trains on `context + horizon` windows (the reference crops to 79
+   tokens and trains on 159-token windows on Hopper at H = 15); in imitation the value placeholder fed as
+   bin 0 is the input whose output predicts the next state's first token (`plan` feeds the value's
+   argmax); goal tokens have learned positions and attend to each other; no residual dropout after
+   the attention projection; the output heads keep PyTorch's default init; the learning rate decays
+   by updates, not by tokens seen; no `k_act` top-k for action tokens (the cdf cut only);
+   `np.quantile` bin edges instead of the reference's strided sort (the same bins up to ties).
 Docs and results: docs/trajectory_transformer.md.
 """
 
