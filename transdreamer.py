@@ -122,7 +122,7 @@ class Args:
     actor_lr: float = arg(2e-4, "actor learning rate")
     critic_lr: float = arg(3e-4, "critic learning rate")
     eval_every: int = arg(5_000, "environment steps between evaluations")
-    eval_episodes: int = arg(10, "episodes per evaluation (mode actions)")
+    eval_episodes: int = arg(50, "episodes per evaluation (mode actions; the docs' tables use 50)")
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")

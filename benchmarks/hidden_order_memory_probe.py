@@ -1,6 +1,6 @@
 """Memory probe: does a trained world model's prior know which ball pays next once the order has been seen?
 
-    python benchmarks/hidden_order_memory_probe.py dreamer checkpoints/dreamer_hidden_order_2balls.pt
+    python benchmarks/hidden_order_memory_probe.py dreamer runs/bench_dreamer_balls3_seed0/checkpoint.pt
     python benchmarks/hidden_order_memory_probe.py transdreamer CHECKPOINT [--cut 8] [--update-docs]
 
 Drives scripted HiddenOrderBalls episodes (the checkpoint's ball count and view; seeds 20000-...): in the first

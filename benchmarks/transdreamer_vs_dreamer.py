@@ -2,6 +2,8 @@
 
     python benchmarks/transdreamer_vs_dreamer.py run ALGO TASK [flags]   # ALGO: transdreamer | dreamer
     python benchmarks/transdreamer_vs_dreamer.py plot TASK [TAG]        # every saved run of TASK in one figure
+    python benchmarks/transdreamer_vs_dreamer.py curves TASK [TAG]      # the same runs as a table per evaluation
+    python benchmarks/transdreamer_vs_dreamer.py health TASK ALGO       # each metric's range at 5k, 20k, 40k steps
     python benchmarks/transdreamer_vs_dreamer.py references             # random policy and experts, 2-4 balls
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
 
@@ -181,6 +183,51 @@ def load_runs(task, tag=""):
     return runs
 
 
+def curves(task, tag=""):
+    """The learning curves as a table: one row per evaluation, each seed's return (and success), and the mean +- std
+    over seeds of each agent."""
+    import numpy as np
+
+    runs = load_runs(task, tag)
+    balls = task.startswith("balls")
+    head = ["env steps"]
+    for algo, seeds in runs.items():
+        head += [f"{algo} seed {s}" for s in seeds] + [f"{algo} mean +- std"]
+    print("| " + " | ".join(head) + " |\n|" + " --- |" * len(head))
+    n = max(len(rows) for seeds in runs.values() for rows in seeds.values())
+    for i in range(n):
+        step = next(rows[i]["step"] for seeds in runs.values() for rows in seeds.values() if len(rows) > i)
+        cells = [step]
+        for seeds in runs.values():
+            values = [(float(r[i]["eval_return"]), float(r[i]["eval_success"] or "nan")) if len(r) > i else None
+                      for r in seeds.values()]
+            cells += ["-" if v is None else f"{v[0]:.2f}" + (f" ({v[1]:.2f})" if balls else "") for v in values]
+            ret = np.array([v[0] for v in values if v is not None])
+            cells.append(f"{ret.mean():.2f} +- {ret.std():.2f}")
+        print("| " + " | ".join(cells) + " |")
+
+
+HEALTH = ("train_return", "eval_return", "model_loss", "recon_loss", "reward_loss", "kl", "actor_loss", "critic_loss",
+          "actor_entropy", "imag_return")
+
+
+def health(task, algo, steps=(5000, 20000, 40000)):
+    """What a working run logs: each metric's lowest and highest value over the saved seeds at `steps`."""
+    seeds = load_runs(task).get(algo, {})
+    rows = {}
+    for path in sorted(glob.glob(os.path.join(DOCS, algo, f"{TASK_NAMES[task]}_seed*.csv"))):
+        for r in csv.DictReader(open(path)):
+            rows.setdefault(int(r["step"]), []).append(r)
+    print(f"{algo}, {TASK_NAMES[task]}, seeds {', '.join(map(str, seeds))}: lowest - highest over seeds\n")
+    print("| metric | " + " | ".join(f"{s // 1000}k steps" for s in steps) + " |\n|" + " --- |" * (len(steps) + 1))
+    for key in HEALTH:
+        cells = []
+        for s in steps:
+            values = [float(r[key]) for r in rows.get(s, []) if r[key] != ""]
+            cells.append(f"{min(values):.3g} - {max(values):.3g}" if values else "-")
+        print(f"| `{key}` | " + " | ".join(cells) + " |")
+
+
 def plot(task, tag=""):
     """Evaluation return and success against env steps: each seed thin, the mean over seeds thick, the reference
     policies as horizontal lines; prints mean +- std over seeds of the final evaluation and of the area under the
@@ -288,6 +335,10 @@ if __name__ == "__main__":
         run(sys.argv[2], sys.argv[3], sys.argv[4:])
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "plot":
         plot(*sys.argv[2:])
+    elif len(sys.argv) == 4 and sys.argv[1] == "health":
+        health(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) in (3, 4) and sys.argv[1] == "curves":
+        curves(*sys.argv[2:])
     elif sys.argv[1:] == ["references"]:
         print_references()
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
