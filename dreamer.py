@@ -6,7 +6,10 @@ gaussian`; "Dream to Control", Hafner et al. 2020, arXiv:1912.01603) and PlaNet'
 cross-entropy-method planner (`--planner cem`; "Learning Latent Dynamics for Planning from Pixels",
 Hafner et al. 2019, arXiv:1811.04551). Reference code checked against: danijar/dreamerv2
 (`dreamerv2/agent.py`, `nets.py`, `configs.yaml`). Docs, results and the measurements behind the
-defaults: docs/dreamer.md.
+defaults: docs/dreamer.md. It is DreamerV2 with four DreamerV3 pieces ("Mastering Diverse Domains
+through World Models", Hafner et al. 2023, arXiv:2301.04104), each named where it is used: 1%
+unimix in discrete policies (8), the return indexing (7), the optional symlog critic (9) and return
+normalisation (8).
 
 Implementation details:
  1. Replay: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps from the

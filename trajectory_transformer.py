@@ -31,22 +31,20 @@ Implementation details:
  7. Decoding is batched over beams with a key-value cache (`Cache`) written in place: each new
     token costs one position, the real context is stored once for all beams, expanding beams copies
     nothing, and beam selection gathers the survivors' keys once per step.
-    - `beam_search` (imitation, goal reaching): the likelihood beam search of the paper over the
-      planned trajectory (`--horizon` transitions: actions, rewards and states, the unseen value
-      tokens skipped), keeping the `beam_width` most likely sequences token by token; the first
-      action of the best is executed and the search redone every step. `--decode sample` instead
-      samples the action tokens after the inverse top-p cut (for goal reaching from data that are
-      half random walks, where the most likely action is wrong often enough to trap a
-      deterministic policy).
-    - goal reaching: the goal's state tokens (own embedding and positions) are placed before the
-      trajectory.
-    - `beam_plan` (offline RL): per planned transition, expand every beam `n_expand` times, sample
-      the action tokens after an inverse top-p cut (drop the least likely bins holding 60% of the
-      mass), take reward and value as expectations over their predicted bins, rank beams by
-      sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The first
-      action of the best beam is executed and the plan is redone every step.
-    - Near the episode's end every plan stops there (horizon min(H, T - t), as the SPLT authors'
-      planners).
+ 8. `Planner.plan` (offline RL, the reference's `beam_plan`): per planned transition, expand every
+    beam `n_expand` times, sample the action tokens after an inverse top-p cut (drop the least likely
+    bins holding 60% of the mass), take reward and value as expectations over their predicted bins,
+    rank beams by sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The
+    first action of the best beam is executed and the plan is redone every step; near the episode's
+    end every plan stops there (horizon min(H, T - t), as the SPLT authors' planners).
+ 9. `Planner.imitate` (imitation, goal reaching; `beam_search`): the likelihood beam search of the
+    paper over the planned trajectory (`--horizon` transitions: actions, rewards and states, the
+    unseen value tokens skipped), keeping the `beam_width` most likely sequences token by token; the
+    first action of the best is executed and the search redone every step. Goal reaching places the
+    goal's state tokens (own embedding and positions) before the trajectory. `--decode sample`
+    instead samples the action tokens after the inverse top-p cut (for goal reaching from data that
+    are half random walks, where the most likely action is wrong often enough to trap a
+    deterministic policy).
 
 Deviations from the paper and the reference code:
  - A loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping
