@@ -668,7 +668,7 @@ def test_eval_only_evaluates_a_checkpoint_with_other_planning_flags(tmp_path, ca
     out = dreamer.main(_tiny_main_args(tmp_path / "train"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
     before = open(ckpt, "rb").read()
-    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2)
+    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2, total_steps=300)
     first = dreamer.main(args)
     assert first["step"] == 240 and np.isfinite(first["eval_return"]) and first["eval_episodes"] == 2
     assert dreamer.main(args)["eval_return"] == first["eval_return"]  # seeded evaluation: the same episodes

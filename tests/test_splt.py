@@ -304,7 +304,8 @@ def test_eval_only_compares_min_and_max_from_one_model(tmp_path, capsys):
     torch.save({"model": state["model"], "args": state["args"], "step": state["step"]}, weights_only)
     results = {}
     for aggregate in ("min", "max"):
-        args = _tiny_args(tmp_path / aggregate, resume=weights_only, eval_only=True, aggregate=aggregate, horizon=2)
+        args = _tiny_args(tmp_path / aggregate, resume=weights_only, eval_only=True, aggregate=aggregate, horizon=2,
+                          train_steps=30)  # more updates than the checkpoint's 20: eval-only must still train none
         results[aggregate] = splt.main(args)
         assert results[aggregate]["step"] == 20 and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
     again = splt.main(_tiny_args(tmp_path / "again", resume=weights_only, eval_only=True, horizon=2))

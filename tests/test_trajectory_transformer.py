@@ -415,7 +415,8 @@ def test_main_smoke_run_executes_only_valid_actions(tmp_path, monkeypatch):
 def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, capsys):
     out = tt.main(_tiny_args(tmp_path / "train", task="offline_rl"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
-    first = tt.main(_tiny_args(tmp_path / "a", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
+    first = tt.main(_tiny_args(tmp_path / "a", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1,
+                               train_steps=60))  # more than the checkpoint's 40: eval-only must still train none
     again = tt.main(_tiny_args(tmp_path / "b", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
     assert first["step"] == 40 and first["eval_return"] == again["eval_return"]
     assert not os.path.exists(os.path.join(tmp_path / "a" / "run", "checkpoint.pt"))

@@ -627,7 +627,7 @@ def test_training_is_the_same_however_often_it_evaluates(tmp_path):
 def test_eval_only_evaluates_a_checkpoint_without_training(tmp_path, capsys):
     out = td.main(_tiny_main_args(tmp_path / "train"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
-    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2)
+    args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2, total_steps=300)
     first = td.main(args)
     assert first["step"] == 240 and np.isfinite(first["eval_return"])
     assert td.main(args)["eval_return"] == first["eval_return"]

@@ -158,6 +158,21 @@ MUTANTS = [
      "        self.ego_x += self.dt * self.ego_v", "test_envs.py", "ego position moved with the new speed"),
     ("env-split-terminals-only", "envs.py", 'ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1',
      'ends = np.flatnonzero(data["terminals"]) + 1', "test_envs.py", "episodes not cut at timeouts"),
+    # evaluation, checkpoints and datasets
+    ("dr-eval-shares-rng", "dreamer.py", "    with torch.random.fork_rng(devices=[]):\n        torch.manual_seed(seed)\n",
+     "    if True:\n        pass\n", "test_dreamer.py", "evaluation draws from the training generator"),
+    ("td-eval-shares-rng", "transdreamer.py", "    with torch.random.fork_rng(devices=[]):\n        torch.manual_seed(seed)\n",
+     "    if True:\n        pass\n", "test_transdreamer.py", "evaluation draws from the training generator"),
+    ("dr-eval-only-trains", "dreamer.py", "    if args.eval_only:  # the checkpoint's weights", "    if False:  # the checkpoint's weights",
+     "test_dreamer.py", "--eval-only trains on"),
+    ("splt-eval-only-trains", "splt.py", "(step0 if args.eval_only else args.train_steps)", "(args.train_steps)",
+     "test_splt.py", "--eval-only trains on"),
+    ("tt-eval-only-trains", "trajectory_transformer.py", "(step0 if args.eval_only else args.train_steps)",
+     "(args.train_steps)", "test_trajectory_transformer.py", "--eval-only trains on"),
+    ("splt-planning-flags-refused", "splt.py", "    free = RESUMABLE + (PLANNING if args.eval_only else ())",
+     "    free = RESUMABLE", "test_splt.py", "--eval-only refuses --aggregate"),
+    ("env-column-scalars", "envs.py", "v = v.reshape(-1) if k in FLAT_KEYS and v.ndim == 2 and v.shape[1] == 1 else v",
+     "v = v", "test_envs.py", "(N, 1) rewards and terminals not flattened"),
 ]
 
 
