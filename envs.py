@@ -230,10 +230,9 @@ def car_following_dataset(num_steps=100_000, seed=0, headway=None):
     driver = {}
 
     def policy(obs, rng):
-        if obs[0] == 0.0:  # the ego car starts every episode at x = 0: a new driver
-            driver["headway"] = rng.uniform(0.0, 7.0) if headway is None else headway
         return (idm_action(obs, driver["headway"]) + rng.normal(0.0, 0.01, 1)).astype(np.float32)
 
+    policy.reset = lambda rng: driver.update(headway=rng.uniform(0.0, 7.0) if headway is None else headway)
     return collect_dataset(CarFollowing(), policy, num_steps, seed)
 
 
@@ -273,6 +272,7 @@ FOUR_ROOMS_LAYOUT = """
 class FourRooms(gym.Env):
     """Four rooms joined by doorways. Observation ``[agent_row, agent_col, goal_row, goal_col]``; reward 1 and
     termination on the goal, else 0; truncation after `max_steps` steps."""
+    goal_dims = (2, 3)  # the observation's dims that hold the goal cell (for goal-conditioned planners)
 
     def __init__(self, max_steps=100):
         _require(max_steps >= 1, f"max_steps must be at least 1, got {max_steps}")

@@ -464,11 +464,13 @@ def load_data(args):
     return envs.load_dataset(args.dataset), args.env_id
 
 
+STATISTICS = ("obs", "act", "diff", "reward", "value")  # each has a _mean and a _std buffer in the model
+
+
 def dataset_stats(episodes):
     """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards,
     returns."""
-    keys = ("obs", "act", "diff", "reward", "value")
-    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in keys}
+    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in STATISTICS}
     stats = {}
     for k, v in cat.items():
         stats[k + "_mean"], stats[k + "_std"] = v.mean(0), v.std(0) + 1e-6
@@ -658,7 +660,7 @@ def load_model(path, device="cpu"):
     """A trained model and its Args from a checkpoint (statistics included), in eval mode."""
     state = torch.load(path, map_location=device, weights_only=True)
     sd, args = state["model"], Args(**state["args"])
-    stats = {k: v for k, v in sd.items() if "." not in k}  # the normalization buffers
+    stats = {f"{k}_{s}": sd[f"{k}_{s}"] for k in STATISTICS for s in ("mean", "std")}  # the normalization buffers
     model = SPLT(len(sd["obs_mean"]), len(sd["act_mean"]), stats, args).to(device)
     model.load_state_dict(sd)
     return model.eval(), args

@@ -747,7 +747,7 @@ def main(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     data, env_id = load_data(args)
-    goal_dims = (2, 3) if args.task == "goal" else None  # FourRooms: [agent r, c, goal r, c]
+    goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None  # --task goal is FourRooms-only
     episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
     obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
     act_dim = episodes[0].shape[1] - obs_dim - 2
