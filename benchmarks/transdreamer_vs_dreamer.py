@@ -11,7 +11,8 @@ Every command writes (and `plot` reads) runs/docs/, the layout of docs/; add --u
 copies in docs/ instead. Below, docs/ stands for either.
 
 TASK: balls2 / balls3 (HiddenOrderBalls-v0 with 2 balls, 40k steps, or 3 balls, 60k steps at one update per 10
-env steps for both agents; 50 evaluation episodes every 5k steps) or pendulum
+env steps for both agents; 50 evaluation episodes every 5k steps), balls3mem (balls3 with windows of whole
+100-step episodes, 5 x 100) or pendulum
 (InvertedPendulum-v5 with the reference's DMC KL setting). Both scripts run at their shared defaults, so a run of
 each is the same experiment. `run` writes runs/bench_{algo}_{task}_seed{seed}/ as it goes and, at the end, copies
 its metrics to docs/{algo}/{task name}_seed{seed}.csv (task names hidden_order_2balls, hidden_order_3balls,
@@ -39,13 +40,19 @@ TASKS = {
     # 3 balls: 60k steps at one update per 10 (51 replayed steps per env step, the reference's Atari ratio)
     "balls3": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "60000",
                "--train-every", "10", "--eval-every", "5000", "--eval-episodes", "50"],
+    # 3 balls at the window the offline memory test points to: whole 100-step episodes (B x T = 5 x 100, near the
+    # 512 replayed steps of 16 x 32), so that training, imagination starts and acting see the whole episode
+    "balls3mem": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "3", "--total-steps", "60000",
+                  "--train-every", "10", "--seq-len", "100", "--batch-size", "5", "--eval-every", "5000",
+                  "--eval-episodes", "50"],
     "balls2": ["--env-id", "HiddenOrderBalls-v0", "--num-balls", "2", "--total-steps", "40000",
                "--eval-every", "5000", "--eval-episodes", "50"],
     "pendulum": ["--env-id", "InvertedPendulum-v5", "--total-steps", "20000", "--prefill", "2500",
                  "--eval-every", "2000", "--eval-episodes", "10", "--kl-scale", "1.0", "--kl-free", "1.0",
                  "--actor-entropy", "3e-3", "--reward-windows", "0"],
 }
-TASK_NAMES = {"balls3": "hidden_order_3balls", "balls2": "hidden_order_2balls", "pendulum": "pendulum"}
+TASK_NAMES = {"balls3mem": "hidden_order_3balls_mem", "balls3": "hidden_order_3balls", "balls2": "hidden_order_2balls",
+              "pendulum": "pendulum"}
 
 
 def run(algo, task, extra):
