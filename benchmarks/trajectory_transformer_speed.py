@@ -1,6 +1,6 @@
 """Trajectory Transformer planning speed at the paper's Hopper settings, against what the hardware allows.
 
-    python benchmarks/trajectory_transformer_speed.py [--calls 3] [--threads 2] [--profile]
+    python benchmarks/trajectory_transformer_speed.py [--calls 3] [--threads 2] [--profile] [--against FILE]
 
 11-d state, 3-d action (16 tokens per transition), the paper's GPT (4 layers, 4 heads, 128-d, 100 bins), beam
 128, expansion 2, horizon 15, 5 context transitions. Weights are untrained (speed does not depend on them); the
@@ -9,7 +9,9 @@ arithmetic counted from its schedule (every token of every row: the layers' matr
 sees, the output head); this machine's fp32 matmul rate and memory read rate, measured in the same run; the
 compute bound (arithmetic / matmul rate) and the plan's ratio to it; and the bytes of cached keys and values
 that attention reads (one query per row reads every key of its row once: bound by memory, not arithmetic).
-`--profile` adds the 12 most expensive functions of one plan (cProfile).
+`--profile` adds the 12 most expensive functions of one plan (cProfile). `--against FILE` imports another version
+of trajectory_transformer.py (e.g. `git show COMMIT:trajectory_transformer.py > /tmp/old.py`), gives its planner the
+same weights, times both in this process, calls alternating, and says whether they plan the same actions.
 """
 
 import argparse
@@ -68,9 +70,12 @@ def main():
     parser.add_argument("--calls", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--against", default="", help="another trajectory_transformer.py to time beside this one")
     flags = parser.parse_args()
     if flags.calls < 1 or flags.threads < 1:
         parser.error("--calls and --threads must be at least 1")
+    if flags.against and not os.path.isfile(flags.against):
+        parser.error(f"--against: no file at {flags.against!r}")
     torch.set_num_threads(flags.threads)
     obs_dim, act_dim = 11, 3
     D = obs_dim + act_dim + 2
@@ -99,6 +104,26 @@ def main():
     print(f"attention reads {read / 1e9:.1f} GB of cached keys and values | memory {gbps:.1f} GB/s | memory "
           f"bound {read / (gbps * 1e9):.2f} s | the authors' beam_plan: {AUTHORS_SECONDS} s on one thread "
           f"(x{AUTHORS_SECONDS / seconds:.0f})")
+    if flags.against:
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("baseline_tt", flags.against)
+        old = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(old)
+        old_model = old.GPT(D, args.n_bins, (args.context + args.horizon) * D, args.n_layer, args.n_head,
+                            args.n_embd, 0.0).eval()
+        old_model.load_state_dict(model.state_dict())
+        old_planner = old.Planner(old_model, disc, args, obs_dim, act_dim, "cpu")
+        times, plans = {"this file": [], flags.against: []}, {"this file": [], flags.against: []}
+        for i in range(flags.calls):
+            for name, p in (("this file", planner), (flags.against, old_planner)):
+                torch.manual_seed(100 + i)  # the same samples for both
+                t0 = time.perf_counter()
+                plans[name].append(p.plan(context, obs).tolist())
+                times[name].append(time.perf_counter() - t0)
+        new_s, old_s = np.mean(times["this file"]), np.mean(times[flags.against])
+        print(f"against {flags.against}: {new_s:.2f} s against {old_s:.2f} s per plan ({old_s / new_s:.2f}x faster), "
+              f"same planned actions: {plans['this file'] == plans[flags.against]}")
     if flags.profile:
         profiler = cProfile.Profile()
         profiler.enable()
