@@ -638,7 +638,8 @@ class Planner:
             for d in range(2):  # reward, value: expectations over the bins; feed the likeliest bin
                 probs = logits.softmax(-1)
                 expected.append(probs @ centers[d])
-                logits = self.step(probs.argmax(-1), cache)
+                if d == 0 or t < H - 1:  # the last value's output (the next state's first token) is never used
+                    logits = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
             keep = plan_score(rewards, a.gamma).topk(a.beam_width).indices
             logits, rewards, actions = logits[keep], rewards[keep], actions[keep]
