@@ -10,8 +10,7 @@ defaults: docs/transdreamer.md.
 Implementation details:
  1. Replay as in dreamer.py: rows (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps.
  2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)): no recurrent state enters it, so all T
-    posteriors of a window are computed at once; z is `stoch` categoricals of `classes` classes,
-    straight-through.
+    posteriors of a window are computed at once; z is `stoch` categoricals of `classes` classes, straight-through.
  3. TSSM: token_t = ELU(Linear([z_t, a_t])); a causal pre-LN transformer (nanoGPT blocks, learned
     positions) whose output at t is h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is
     masked to steps <= t of the same episode; at an episode start h_t = 0, as the RSSM resets. All T
@@ -115,8 +114,7 @@ class Args:
     actor_unimix: float = arg(0.01, "DreamerV3: discrete policies mix this share of uniform into their probabilities")
     return_norm: bool = arg(False,
                             "DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)")
-    symlog_critic: bool = arg(False,
-                              "DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)")
+    symlog_critic: bool = arg(False, "DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)")
     target_every: int = arg(100, "updates between slow-critic copies")
     model_lr: float = arg(1e-3, "world-model learning rate")
     actor_lr: float = arg(2e-4, "actor learning rate")
@@ -126,8 +124,8 @@ class Args:
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: run --eval-episodes evaluation episodes of the checkpoint's "
-                                 "model into a new run folder, no training")
+    eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
+                                 "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/transdreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -190,9 +188,13 @@ def check_resume(args):
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
-    now = dataclasses.asdict(args)
+    now, free = dataclasses.asdict(args), RESUMABLE
+    if args.eval_only:  # settings left at their defaults take the checkpoint's: `--resume X --eval-only` suffices
+        default = dataclasses.asdict(Args())
+        now.update({k: v for k, v in saved.items() if k in now and k not in free and now[k] == default[k]})
+        vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in RESUMABLE and saved.get(k) != v]
+              for k, v in now.items() if k not in free and saved.get(k) != v]
     if differ:
         raise ValueError(f"--resume: {args.resume} was trained with other settings: "
                          f"{', '.join(differ)}")
@@ -384,8 +386,7 @@ def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
     """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and
     p(z_t | h_t)):
 
-        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)),
-        free)
+        loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
 
     `post` and `prior` are logits (..., stoch * classes). Both terms have the value of KL(q || p);
     the prior receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats
@@ -503,8 +504,7 @@ class TransDreamer(nn.Module):
         `cache` the keys and values of the context (from `start`) and of earlier imagined tokens are
         kept; without it the whole sequence is recomputed every step (the reference's way); both
         give the same states if `start` was computed with the current weights, as update() does.
-        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K,
-        ...)."""
+        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
         K, C = start["z_hist"].shape[:2]
         dev = start["z"].device

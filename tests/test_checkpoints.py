@@ -1,9 +1,10 @@
 """The pretrained models in checkpoints/ load with each script's own --eval-only and act better than chance.
 
-Each evaluates one episode with the settings the checkpoint was trained with (as checkpoints/README.md's commands
-do). The bars are the environments' chance levels, far below what the trained models score: CartPole-v1's random
-policy lasts about 22 steps; FourRooms-v0's random walk reaches its goal in 35% of the episodes; on
-CarFollowing-v0 a crash costs -100, so a return above 0 means the episode ended without one.
+Each evaluates one episode from `--resume PATH --eval-only` alone (plus the planning flags checkpoints/README.md
+gives), so the training settings must come from the checkpoint. The bars are the environments' chance levels, far
+below what the trained models score: CartPole-v1's random policy lasts about 22 steps; FourRooms-v0's random walk
+reaches its goal in 35% of the episodes; on CarFollowing-v0 a crash costs -100, so a return above 0 means the
+episode ended without one.
 """
 
 import dataclasses
@@ -18,11 +19,12 @@ import trajectory_transformer
 import transdreamer
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
-CHECKPOINTS = {  # file: (script, the least return one evaluation episode must reach)
-    "dreamer_cartpole_seed0.pt": (dreamer, 100.0),
-    "transdreamer_cartpole_seed0.pt": (transdreamer, 100.0),
-    "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, 1.0),
-    "splt_car_following_3k_seed0.pt": (splt, 0.0),
+CHECKPOINTS = {  # file: (script, planning flags as checkpoints/README.md gives them, the least return of one episode)
+    "dreamer_cartpole_seed0.pt": (dreamer, {}, 100.0),
+    "transdreamer_cartpole_seed0.pt": (transdreamer, {}, 100.0),
+    "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, {"decode": "sample", "cdf_act": 0.3},
+                                                        1.0),
+    "splt_car_following_3k_seed0.pt": (splt, {}, 0.0),
 }
 
 
@@ -39,12 +41,14 @@ def test_every_checkpoint_is_listed_and_small():
 
 @pytest.mark.parametrize("name", sorted(CHECKPOINTS))
 def test_checkpoint_evaluates(name, tmp_path):
-    module, least = CHECKPOINTS[name]
+    module, planning, least = CHECKPOINTS[name]
     path = os.path.join(ROOT, "checkpoints", name)
     saved = torch.load(path, weights_only=True)["args"]
-    fields = {f.name for f in dataclasses.fields(module.Args)}
-    assert set(saved) == fields  # trained at today's flags: --eval-only reads each of them
-    args = module.Args(**{**saved, "resume": path, "eval_only": True, "eval_episodes": 1, "threads": 1,
-                          "run_dir": str(tmp_path / "eval")})
+    assert set(saved) == {f.name for f in dataclasses.fields(module.Args)}  # trained at today's flags
+    # `--resume PATH --eval-only` and nothing else: the settings left at their defaults come from the checkpoint
+    args = module.Args(resume=path, eval_only=True, eval_episodes=1, threads=1, run_dir=str(tmp_path / "eval"),
+                       **planning)
     out = module.main(args)
     assert out["eval_return"] >= least
+    assert {k: getattr(args, k) for k in saved if k not in module.RESUMABLE + getattr(module, "PLANNING", ())} == {
+        k: v for k, v in saved.items() if k not in module.RESUMABLE + getattr(module, "PLANNING", ())}
