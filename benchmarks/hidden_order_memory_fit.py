@@ -17,7 +17,8 @@ and the paper's world-model figures for 15 steps of open-loop imagination (prior
 real context (the rest of a T-row window, at least 17 rows): image MSE per pixel in [0, 1], and the share of
 imagined steps onto a ball whose predicted reward is within 1.5 of the true one. Each run writes
 runs/memory_fit/{model}_T{window}_seed{seed}.csv (and a checkpoint it resumes from); `table` joins them into
-runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs: docs/transdreamer/).
+runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs: docs/transdreamer/), prints each run every 3000
+updates, and the known answers on the held-out steps: 3 / 0 / 3 with memory, 3 / balls left without.
 """
 
 import argparse
@@ -94,6 +95,14 @@ def open_loop(algo, agent, data, T, windows=64, seed=0):
     return mse, float(hit[onto_ball].mean()) if onto_ball.any() else float("nan")
 
 
+def held_out(seed, env=None):
+    """The 100 held-out episodes of a seed, as probe.drive's rows."""
+    if env is None:
+        args = dreamer.parse_args(["--num-balls", str(BALLS)])
+        env = envs.make_env(args.env_id, **dreamer.env_kwargs(args))
+    return probe.drive(env, 100, seed=900_000 + 1000 * seed, random_share=0.2, delay_share=0.3)
+
+
 def run(o):
     torch.set_num_threads(o.threads) if o.threads else None
     algo = "dreamer" if o.model == "rssm" else "transdreamer"
@@ -105,7 +114,7 @@ def run(o):
     env = envs.make_env(args.env_id, **module.env_kwargs(args))
     t0 = time.time()
     train = probe.drive(env, o.episodes, seed=1000 * o.seed, random_share=0.2, delay_share=0.3)
-    test = probe.drive(env, 100, seed=900_000 + 1000 * o.seed, random_share=0.2, delay_share=0.3)
+    test = held_out(o.seed, env)
     replay = replay_of(module, train)
     print(f"{o.model} T={o.window} B={B} seed {o.seed}: {o.episodes} training episodes "
           f"({int((train['reward'] > 0).sum())} paying rows), held out: "
@@ -192,11 +201,11 @@ def table(o):
             axes[0].plot(x, f_("right_cut") - f_("wrong_cut"), colour, ls=":")
             axes[1].plot(x, f_("control"), colour, label=label)
             axes[2].plot(x, f_("reward_accuracy"), colour, label=label)
-            last = rs[-1]
-            v = {k: float(last[k]) for k in FIELDS[4:11]}
-            print(f"| {model} | {window} | {seed} | {last['updates']} | {v['right']:.2f} | {v['wrong']:.2f} | "
-                  f"{v['right'] - v['wrong']:.2f} | {v['control']:.2f} | {v['right_cut'] - v['wrong_cut']:.2f} | "
-                  f"{v['image_mse']:.4f} | {v['reward_accuracy']:.2f} |")
+            for r in [r for r in rs if int(r["updates"]) % 3000 == 0 and r is not rs[-1]] + [rs[-1]]:
+                v = {k: float(r[k]) for k in FIELDS[4:11]}
+                print(f"| {model} | {window} | {seed} | {r['updates']} | {v['right']:.2f} | {v['wrong']:.2f} | "
+                      f"{v['right'] - v['wrong']:.2f} | {v['control']:.2f} | {v['right_cut'] - v['wrong_cut']:.2f} "
+                      f"| {v['image_mse']:.4f} | {v['reward_accuracy']:.2f} |")
     titles = ("right minus wrong (dotted: history cut to 8 rows)", "control: the last ball (+3 due)",
               "reward accuracy on imagined ball steps")
     for ax, title in zip(axes, titles):
@@ -208,6 +217,12 @@ def table(o):
     fig.tight_layout()
     fig.savefig(os.path.join(dest, "memory_fit.png"), dpi=120)
     print(f"wrote {os.path.join(dest, 'memory_fit.csv')} and memory_fit.png")
+    test = held_out(0)  # the known answers on seed 0's held-out steps, without a model
+    rows = probe.probe_rows(test, BALLS)
+    left = {k: (3.0 / (BALLS - test["position"][rows[k]])).mean() for k in ("right", "wrong", "control")}
+    print(f"seed 0's held-out steps: a model that remembers the order predicts 3 / 0 / 3 (right / wrong / control); "
+          f"one that sees how many balls are left but knows no order, 3 / balls left: {left['right']:.2f} / "
+          f"{left['wrong']:.2f} / {left['control']:.2f} (right - wrong {left['right'] - left['wrong']:.2f})")
 
 
 def main():
