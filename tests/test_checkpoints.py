@@ -3,8 +3,9 @@
 Each evaluates one episode from `--resume PATH --eval-only` alone (plus the planning flags checkpoints/README.md
 gives), so the training settings must come from the checkpoint. The bars are the environments' chance levels, far
 below what the trained models score: CartPole-v1's random policy lasts about 22 steps; FourRooms-v0's random walk
-reaches its goal in 35% of the episodes; on CarFollowing-v0 a crash costs -100, so a return above 0 means the
-episode ended without one.
+reaches its goal in 35% of the episodes; HiddenOrderBalls-v0's with 2 balls returns 2.1 (6 is one completed round:
+both balls in order, 3 each); on CarFollowing-v0 a crash costs -100, so a return above 0 means the episode ended
+without one.
 """
 
 import dataclasses
@@ -21,6 +22,7 @@ import transdreamer
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 CHECKPOINTS = {  # file: (script, planning flags as checkpoints/README.md gives them, the least return of one episode)
     "dreamer_cartpole_seed0.pt": (dreamer, {}, 100.0),
+    "dreamer_hidden_order_2balls_seed0.pt": (dreamer, {}, 6.0),
     "transdreamer_cartpole_seed0.pt": (transdreamer, {}, 100.0),
     "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, {"decode": "sample", "cdf_act": 0.3},
                                                         1.0),
