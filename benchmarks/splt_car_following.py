@@ -90,7 +90,9 @@ def main():
     argv = [a for a in argv if a != "--checkpoint"]
     if checkpoint:
         model, args = splt.load_model(checkpoint)
-        args, out = splt.parse_args([f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()] + argv), None
+        flags = [f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()
+                 if k != "eval_only"]  # the checkpoint's settings as a command line (a training run's: no eval-only)
+        args, out = splt.parse_args(flags + argv), None
         if args.threads:
             torch.set_num_threads(args.threads)
     else:

@@ -28,3 +28,16 @@ def test_a_benchmark_writes_runs_and_leaves_docs_untouched(tmp_path):
     done = subprocess.run([sys.executable, "benchmarks/envs_figures.py", "--nope"], cwd=tmp_path, capture_output=True,
                           text=True)
     assert done.returncode == 1 and "update-docs" in done.stderr  # unknown flags: the usage, not a traceback
+
+
+def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
+    for name in ("benchmarks", "checkpoints"):
+        shutil.copytree(os.path.join(ROOT, name), tmp_path / name)
+    for name in ("envs.py", "splt.py"):
+        shutil.copy(os.path.join(ROOT, name), tmp_path)
+    done = subprocess.run([sys.executable, "benchmarks/splt_car_following.py", "--skip-tt", "--checkpoint",
+                           "checkpoints/splt_car_following_3k_seed0.pt", "--eval-episodes", "2", "--dataset-steps",
+                           "2000", "--threads", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert {"car_following.png", "car_following.csv"} <= set(os.listdir(tmp_path / "runs" / "docs" / "splt"))
+    assert not os.path.exists(tmp_path / "docs")  # without --update-docs nothing is written to docs/

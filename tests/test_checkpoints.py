@@ -52,5 +52,5 @@ def test_checkpoint_evaluates(name, tmp_path):
                        **planning)
     out = module.main(args)
     assert out["eval_return"] >= least
-    assert {k: getattr(args, k) for k in saved if k not in module.RESUMABLE + getattr(module, "PLANNING", ())} == {
-        k: v for k, v in saved.items() if k not in module.RESUMABLE + getattr(module, "PLANNING", ())}
+    free = module.RESUMABLE + getattr(module, "PLANNING", ())  # the settings the command line keeps
+    assert {k: getattr(args, k) for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
