@@ -29,8 +29,9 @@ Implementation details:
     transitions. Training windows are `context + horizon` transitions, so a plan never runs past the
     positions it learned.
  7. Decoding is batched over beams with a key-value cache (`Cache`) written in place: each new
-    token costs one position, the real context is stored once for all beams, expanding beams copies
-    nothing, and beam selection gathers the survivors' keys once per step.
+    token costs one position, value tokens (no query sees them) are never stored, the real context
+    is stored once for all beams, expanding beams copies nothing, and beam selection gathers the
+    survivors' keys once per step.
  8. `Planner.plan` (offline RL, the reference's `beam_plan`): per planned transition, expand every
     beam `n_expand` times, sample the action tokens after an inverse top-p cut (drop the least likely
     bins holding 60% of the mass), take reward and value as expectations over their predicted bins,
@@ -338,8 +339,8 @@ class SelfAttention(nn.Module):
         self.qkv, self.proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
 
     def forward(self, x, allowed, cache=None, layer=0):
-        """x (B, L, C); allowed (L, S) bool over the S keys: x's own without a cache, else the
-        cache's keys followed by x's (which are written into the cache)."""
+        """x (B, L, C); allowed (L, L) bool over x's own keys (with a cache: besides every cached
+        key, and x's visible keys are written into it)."""
         B, L, C = x.shape
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2)
                    for t in self.qkv(x).split(C, 2))
@@ -396,15 +397,13 @@ class GPT(nn.Module):
     def _run(self, x, pos, cache):
         """x (B, L, C) at positions pos (L,) (-1: a goal token, visible to every query)."""
         D = self.D
-        key_pos = pos if cache is None else torch.cat([cache.positions(), pos])
-        visible = (key_pos < 0) | (key_pos % D != D - 1)  # as the reference: no value is a key
-        causal = (key_pos[None, :] <= pos[:, None]) | (key_pos[None, :] < 0)
-        allowed = visible[None, :] & causal
+        visible = (pos < 0) | (pos % D != D - 1)  # as the reference: no value is a key
+        allowed = visible[None, :] & ((pos[None, :] <= pos[:, None]) | (pos[None, :] < 0))  # causal
         x = self.drop(x)
         for i, block in enumerate(self.blocks):
             x = block(x, allowed, cache, i)
         if cache is not None:
-            cache.advance(pos)
+            cache.advance(pos, allowed)
         return x
 
     def _goal(self, goal_bins):
@@ -431,80 +430,50 @@ class GPT(nn.Module):
 
 
 class Cache:
-    """Keys and values for decoding, in preallocated buffers written in place (no copy per token).
-
-    The rows live in levels: level j holds per layer keys and values (R_j, heads, length, head size)
-    and query row b reads its row b % R_j. The real context is one level of one row that every beam
-    shares, and expanding beams is a new level over their parents, so neither is copied per beam;
-    `keep` (beam selection) gathers the surviving rows' keys into one level, the only copy."""
+    """Keys and values for decoding in preallocated buffers, written in place (no copy per token).
+    Only keys a later query may see are kept (never a value's: `GPT._run`), so decoding needs no mask.
+    Level j holds per layer keys and values (2, R_j, heads, room, head size); query row b reads its
+    row b % R_j: the real context is one row every beam shares, expanding beams a level over their
+    parents (no copy); `keep` (beam selection) gathers the survivors' keys into one level."""
 
     def __init__(self, model, rows, room):
-        self.model, self.levels, self.next = model, [], 0  # next: the next trajectory position
-        self.spare = None  # the level `keep` replaced, reused by the next `keep`
+        self.model, self.levels, self.next, self.spare = model, [], 0, None  # next: trajectory position
         self.push(rows, room)
 
-    def push(self, rows, room):
-        """A new level of `rows` rows (a multiple of the level below's) with room for `room`
-        tokens."""
-        m = self.model
-        C, device = m.pos.shape[1], m.pos.device
-        kv = torch.empty(len(m.blocks), 2, rows, m.n_head, room, C // m.n_head, device=device)
-        self.levels.append({"kv": kv, "pos": torch.empty(room, dtype=torch.long, device=device),
-                            "n": 0})
-
-    def positions(self):
-        """The trajectory positions of every cached key, level by level (-1: goal tokens)."""
-        return torch.cat([level["pos"][:level["n"]] for level in self.levels])
+    def push(self, rows, room):  # a new level of `rows` rows (a multiple of the last's), room for `room` keys
+        m, hs = self.model, self.model.pos.shape[1] // self.model.n_head
+        self.levels.append([torch.empty(len(m.blocks), 2, rows, m.n_head, room, hs, device=m.pos.device), 0])
 
     def attend(self, layer, q, k, v, allowed):
-        """Write k, v (B, nh, L, hs) into the top level, then softmax(q K^T / sqrt(hs)) V over the
-        allowed keys of every level."""
-        top, (B, nh, L, hs) = self.levels[-1], q.shape
-        n = top["n"]
-        if n + L > top["kv"].shape[4]:
-            raise ValueError(f"cache level full: {n} + {L} tokens, room for {top['kv'].shape[4]}")
-        top["kv"][layer, 0, :, :, n:n + L], top["kv"][layer, 1, :, :, n:n + L] = k, v
-        parts = [level["kv"][layer, :, :, :, :level["n"] + (L if level is top else 0)]
-                 for level in self.levels]  # (2, R, nh, S_j, hs) each
-        scores = []
-        for p in parts:  # query row m * R + r reads row r of a level of R rows
-            R = p.shape[1]
-            scores.append(torch.einsum("mrhld,rhsd->mrhls", q.view(B // R, R, nh, L, hs), p[0])
-                          .reshape(B, nh, L, -1))
-        scores = torch.cat(scores, -1)
-        w = (scores / math.sqrt(hs)).masked_fill(~allowed, float("-inf")).softmax(-1)
-        out = 0
-        for piece, p in zip(w.split([p.shape[3] for p in parts], -1), parts):
-            R = p.shape[1]
-            out = out + torch.einsum("mrhls,rhsd->mrhld", piece.reshape(B // R, R, nh, L, -1),
-                                     p[1]).reshape(B, nh, L, hs)
+        """softmax(q K^T / sqrt(hs)) V over the cached keys and x's own `allowed` (L, L) keys."""
+        B, nh, L, hs = q.shape
+        q = q / math.sqrt(hs)
+        levels = [(kv[layer, :, :, :, :n], kv.shape[2]) for kv, n in self.levels]  # query m * R + r: row r
+        scores = [torch.einsum("mrhld,rhsd->mrhls", q.unflatten(0, (-1, R)), kv[0]).flatten(0, 1) for kv, R in levels]
+        own = (q @ k.transpose(-1, -2)).masked_fill(~allowed, float("-inf"))
+        w = torch.cat(scores + [own], -1).softmax(-1).split([kv.shape[3] for kv, _ in levels] + [L], -1)
+        out = w[-1] @ v + sum(torch.einsum("mrhls,rhsd->mrhld", p.unflatten(0, (-1, R)), kv[1]).flatten(0, 1)
+                              for p, (kv, R) in zip(w, levels))
+        kv, n = self.levels[-1]  # into the top level: the keys a later query may see (the last sees all)
+        kv[layer, :, :, :, n:n + int(allowed[-1].sum())] = torch.stack([k, v])[:, :, :, allowed[-1]]
         return out
 
-    def advance(self, pos):
-        top = self.levels[-1]
-        top["pos"][top["n"]:top["n"] + len(pos)] = pos
-        top["n"] += len(pos)
+    def advance(self, pos, allowed):  # after every layer wrote them: count the new keys, move on
+        self.levels[-1][1] += int(allowed[-1].sum())
         self.next = max(self.next, int(pos[-1]) + 1)
 
     def keep(self, index, room):
-        """Beam selection: the query rows `index` become one level above the shared first level,
-        each row's keys gathered from its ancestors, with room for `room` more tokens."""
-        first, rest = self.levels[0], self.levels[1:]
-        used = sum(level["n"] for level in rest)
-        spare, self.spare, self.levels = self.spare, rest[0] if rest else None, [first]
-        fits = spare is not None and spare["kv"].shape[2] == len(index)
-        if fits and spare["kv"].shape[4] >= used + room:
-            spare["n"] = 0  # write into the level before last: fresh pages would cost page faults
-            self.levels.append(spare)
+        """Beam selection: rows `index` become one level over the first, keys gathered from ancestors."""
+        rest, spare, used = self.levels[1:], self.spare, sum(n for _, n in self.levels[1:])
+        self.spare, self.levels = rest[0] if rest else None, self.levels[:1]
+        if spare is not None and spare[0].shape[2] == len(index) and spare[0].shape[4] >= used + room:
+            self.levels.append([spare[0], 0])  # reuse the level before last: fresh pages cost page faults
         else:
             self.push(len(index), used + room)
         new = self.levels[-1]
-        for level in rest:
-            rows, n, at = index % level["kv"].shape[2], level["n"], new["n"]
-            torch.index_select(level["kv"][:, :, :, :, :n], 2, rows,  # out=: one copy, no temporary
-                               out=new["kv"][:, :, :, :, at:at + n])
-            new["pos"][at:at + n] = level["pos"][:n]
-            new["n"] += n
+        for kv, n in rest:  # out=: one copy, no temporary
+            torch.index_select(kv[:, :, :, :, :n], 2, index % kv.shape[2], out=new[0][:, :, :, :, new[1]:new[1] + n])
+            new[1] += n
 
 
 def tt_loss(logits, targets, mask, weights):

@@ -16,9 +16,10 @@ with the acting context (RSSM: the whole episode; TSSM: the last T - 1 tokens) a
 and the paper's world-model figures for 15 steps of open-loop imagination (prior modes, the real actions) after
 real context (the rest of a T-row window, at least 17 rows): image MSE per pixel in [0, 1], and the share of
 imagined steps onto a ball whose predicted reward is within 1.5 of the true one. Each run writes
-runs/memory_fit/{model}_T{window}_seed{seed}.csv (and a checkpoint it resumes from); `table` joins them into
-runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs: docs/transdreamer/), prints each run every 3000
-updates, and the known answers on the held-out steps: 3 / 0 / 3 with memory, 3 / balls left without.
+runs/memory_fit/{model}_T{window}_seed{seed}.csv (and a checkpoint it resumes from); `table` joins them, and the
+committed rows of runs not in runs/, into runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs:
+docs/transdreamer/), prints each run every 3000 updates, and the known answers on the held-out steps: 3 / 0 / 3
+with memory, 3 / balls left without.
 """
 
 import argparse
@@ -173,6 +174,10 @@ def table(o):
     rows = []
     for path in sorted(glob.glob(os.path.join(OUT, "*_T*_seed*.csv"))):
         rows += list(csv.DictReader(open(path)))
+    committed = os.path.join(ROOT, "docs", "transdreamer", "memory_fit.csv")
+    ran = {(r["model"], r["window"], r["seed"]) for r in rows}
+    if os.path.isfile(committed):  # runs not in runs/ keep their committed rows
+        rows += [r for r in csv.DictReader(open(committed)) if (r["model"], r["window"], r["seed"]) not in ran]
     if not rows:
         sys.exit(f"no runs in {OUT}: run `hidden_order_memory_fit.py run ...` first")
     dest = os.path.join(ROOT, "docs", "transdreamer") if o.update_docs else OUT
