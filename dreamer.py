@@ -144,7 +144,7 @@ class Args:
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
     eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings but planning flags: the checkpoint's")
+                                 "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -209,9 +209,9 @@ def check_resume(args):
                          f"({type(e).__name__})") from None
     now = dataclasses.asdict(args)
     free = RESUMABLE + (PLANNING if args.eval_only else ())
-    if args.eval_only:  # settings left at their defaults take the checkpoint's: `--resume X --eval-only` suffices
+    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
         default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in free and now[k] == default[k]})
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]

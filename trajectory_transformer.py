@@ -57,6 +57,8 @@ Deviations from the paper and the reference code:
    either way).
  - `--termination-penalty` is added to the last reward of a terminal episode, default 0 (the
    reference replaces that reward with the penalty, -100 on D4RL).
+ - Defaults: 2 blocks of 64-d at batch 64 for 15,000 updates, SPLT's model size, a CPU hour (the
+   paper: 4 blocks of 128-d at batch 256; `--n-layer 4 --n-embd 128 --batch-size 256`).
  - Quantile bins share the rare crash reward of the car data with the slowest driving (bin 0 decodes
    to -49.6 where the crash pays -99): the planner sees a blurred penalty.
  - Found in a line-by-line reading; none measured alone unless said: plans stop at the episode's end
@@ -114,20 +116,20 @@ class Args:
     strategy: str = arg("quantile", "quantile | uniform")
     gamma: float = arg(0.99, "discount of the return-to-go and of the planner")
     termination_penalty: float = arg(0.0, "added to the reward of real terminals (reference: -100)")
-    n_layer: int = arg(4, "transformer blocks")
+    n_layer: int = arg(2, "transformer blocks (paper: 4)")
     n_head: int = arg(4, "attention heads")
-    n_embd: int = arg(128, "embedding width")
+    n_embd: int = arg(64, "embedding width (paper: 128)")
     dropout: float = arg(0.1, "dropout in attention and MLPs")
     max_tokens: int = arg(512, "the context cap in tokens")
-    batch_size: int = arg(256, "windows per update")
-    train_steps: int = arg(4_000, "updates (the offline equivalent of --total-steps)")
+    batch_size: int = arg(64, "windows per update (paper: 256)")
+    train_steps: int = arg(15_000, "updates (the offline equivalent of --total-steps)")
     lr: float = arg(6e-4, "peak learning rate")
     warmup: int = arg(400, "linear warm-up updates")
     weight_decay: float = arg(0.1, "on matrices only")
     action_weight: float = arg(5.0, "loss weight of action tokens")
     horizon: int = arg(5, "planned transitions")
     context: int = arg(5, "real transitions kept as context")
-    beam_width: int = arg(32, "beams kept")
+    beam_width: int = arg(128, "beams kept")
     n_expand: int = arg(2, "samples per beam and planned transition (offline RL)")
     cdf_act: float = arg(0.6, "inverse top-p cut for sampled action tokens")
     decode: str = arg("beam", "imitation, goal: beam (likeliest actions) | sample (--cdf-act cut)")
@@ -136,7 +138,7 @@ class Args:
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
     eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings but planning flags: the checkpoint's")
+                                 "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
@@ -205,9 +207,9 @@ def check_resume(args):
                          f"({type(e).__name__})") from None
     now = dataclasses.asdict(args)
     free = RESUMABLE + (PLANNING if args.eval_only else ())
-    if args.eval_only:  # settings left at their defaults take the checkpoint's: `--resume X --eval-only` suffices
+    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
         default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in free and now[k] == default[k]})
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]

@@ -19,7 +19,9 @@ A model that remembers the order predicts about 3 on right steps and 0 on wrong 
 without memory cannot tell them apart; the control row shows whether it predicts a certain reward at all. The
 history cut reads the same steps with the model's memory cut to the last `--cut` rows (TransDreamer: that many
 tokens of context; Dreamer: re-filtered from a zero state `--cut` steps back): separation that memory explains is
-the part that disappears under the cut. Writes runs/memory_probe/{algo}_{n}balls_seed{k}.txt; --update-docs writes
+the part that disappears under the cut. The last column reads the reward head on posterior samples instead (the
+frame x_t seen): a low prior beside a high posterior is a prior that does not foresee the reward, a low posterior
+a reward head that does not know it. Writes runs/memory_probe/{algo}_{n}balls_seed{k}.txt; --update-docs writes
 docs/{algo}/memory_probe_{n}balls_seed{k}.txt instead (--tag NAME adds _NAME to the name).
 """
 
@@ -54,12 +56,13 @@ def label(u, action):
     return PAID if u.paid[u.progress] else RIGHT
 
 
-def drive(env, episodes, seed=20_000, random_share=0.0, delay_share=0.0, delay=(32, 48)):
+def drive(env, episodes, seed=20_000, random_share=0.0, delay_share=0.0, delay=(32, 48), policy=None):
     """Scripted episodes as replay rows (x_t, a_{t-1}, r_t, c_t, is_first_t) after PAD empty episode starts,
     with each row's label, first-round flag, position in the order and steps since the last completed round
     (-1: none yet). After the first round, `random_share` of the actions are uniformly random, and after
     `delay_share` of the completed rounds the driver wanders for delay[0]-delay[1] steps without touching a
-    ball, so that the evidence of that round is older than a 31-step context."""
+    ball, so that the evidence of that round is older than a 31-step context. `policy` (reset(), then obs ->
+    action) drives every step instead, labelled alike."""
     u, A, rng = env.unwrapped, env.action_space.n, np.random.default_rng(seed)
     cols = {k: [] for k in ("obs", "prev_action", "reward", "cont", "is_first", "label", "first", "position",
                             "since")}
@@ -76,8 +79,11 @@ def drive(env, episodes, seed=20_000, random_share=0.0, delay_share=0.0, delay=(
         expert = hidden_order_expert(env, memory=True, seed=seed + episode)
         add(obs, None, 0.0, True)
         done, last_round, target, wander = False, None, None, 0
+        policy.reset() if policy else None
         while not done:
-            if u.rounds == 0:
+            if policy:
+                action = policy(obs)
+            elif u.rounds == 0:
                 action = expert(obs)
             elif wander > 0:  # a delay: random moves that land on no ball
                 balls = {u.ball_cells[b] for b in range(u.num_balls) if u.visible[b]}
@@ -108,15 +114,31 @@ def drive(env, episodes, seed=20_000, random_share=0.0, delay_share=0.0, delay=(
     return {k: np.array(v, np.uint8 if k == "obs" else None) for k, v in cols.items()}
 
 
+class AgentPolicy:
+    """The agent's own actions, sampled as when it collects its data (`--driver agent`)."""
+
+    def __init__(self, module, agent, env):
+        self.module, self.agent, self.env = module, agent, env
+
+    def reset(self):
+        self.state = self.agent.initial_state("cpu")
+
+    @torch.no_grad()
+    def __call__(self, obs):
+        action, self.state = self.agent.act(torch.as_tensor(self.module.as_obs(obs))[None], self.state, explore=True)
+        return int(self.module.to_env_action(action, self.env.action_space))
+
+
 def acting_length(algo, agent):
     """Rows a model sees when it acts: Dreamer filters the whole episode, TransDreamer the last T - 1 tokens."""
     return PAD if algo == "dreamer" else agent.args.seq_len
 
 
 @torch.no_grad()
-def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256):
+def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256, seen=False):
     """Mean reward head over `samples` one-step prior samples at each row of `rows` (predicting r_t before x_t
-    is seen), the model filtering the `length` rows up to it: windows of the data as in training."""
+    is seen; `seen`: posterior samples, x_t seen), the model filtering the `length` rows up to it: windows of
+    the data as in training."""
     wm = agent.wm
     core = wm.rssm if algo == "dreamer" else wm.tssm
     needed = np.unique((np.asarray(rows)[:, None] - length + 1 + np.arange(length)).ravel())
@@ -129,7 +151,7 @@ def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256):
         idx = np.asarray(rows[i:i + chunk])[:, None] - length + 1 + np.arange(length)  # (N, L)
         states = core.observe(embed[idx], torch.as_tensor(data["prev_action"][idx]).float(),
                               torch.as_tensor(data["is_first"][idx]).float())
-        h, prior = states["h"][:, -1], states["prior"][:, -1]
+        h, prior = states["h"][:, -1], states["post" if seen else "prior"][:, -1]
         z = core.sample(prior.expand(samples, -1, -1))  # (S, N, z_dim)
         out.append(wm.reward(torch.cat([h.expand(samples, -1, -1), z], -1)).squeeze(-1).mean(0))
     return torch.cat(out).numpy() if out else np.zeros(0)
@@ -157,16 +179,18 @@ def probe_rows(data, num_balls, cap=None, seed=0):
     return out
 
 
-def read_probe(algo, agent, data, num_balls, cut, cap=None):
-    """{group: (mean prediction with the acting context, with the history cut, steps)}."""
+def read_probe(algo, agent, data, num_balls, cut, cap=None, seen=False):
+    """{group: (mean prediction with the acting context, with the history cut, steps[, on the posterior])}."""
     torch.manual_seed(0)  # the posterior and prior samples: the same table on every run
     full, out = acting_length(algo, agent), {}
     for name, rows in probe_rows(data, num_balls, cap).items():
         if len(rows) == 0:
-            out[name] = (float("nan"), float("nan"), 0)
+            out[name] = (float("nan"), float("nan"), 0) + ((float("nan"),) if seen else ())
             continue
         out[name] = (float(prior_rewards(algo, agent, data, rows, full).mean()),
                      float(prior_rewards(algo, agent, data, rows, cut).mean()), len(rows))
+        if seen:  # the same context, the frame x_t seen: does the reward head know the reward at all?
+            out[name] += (float(prior_rewards(algo, agent, data, rows, full, seen=True).mean()),)
     return out
 
 
@@ -174,14 +198,15 @@ TRUE_REWARD = {"right": 3, "wrong": 0, "paid": 0, "control": 3}
 
 
 def report(groups, cut):
-    lines = [f"| steps onto a ball (true reward) | predicted reward | with the history cut to {cut} rows | steps |",
-             "| --- | --- | --- | --- |"]
-    for name, (full, short, n) in groups.items():
+    lines = [f"| steps onto a ball (true reward) | predicted reward | with the history cut to {cut} rows | steps "
+             "| posterior (frame seen) |", "| --- | --- | --- | --- | --- |"]
+    for name, (full, short, n, seen) in groups.items():
         kind = name.split(",")[1].strip() if name.startswith("first round") else name.split(",")[0]
         where = name if name.startswith("first round") else f"after the first round, {name}"
         if name == "control":
             where = "control: the last ball of a round (certain without memory)"
-        lines.append(f"| {where} (+{TRUE_REWARD[kind]}) | {full:.2f} | {short:.2f} | {n} |".replace("(+0)", "(0)"))
+        lines.append(f"| {where} (+{TRUE_REWARD[kind]}) | {full:.2f} | {short:.2f} | {n} | {seen:.2f} |"
+                     .replace("(+0)", "(0)"))
     sep = groups["right"][0] - groups["wrong"][0], groups["right"][1] - groups["wrong"][1]
     lines.append(f"\nright minus wrong after the first round: {sep[0]:.2f} (memory would give 3), "
                  f"{sep[1]:.2f} with the history cut")
@@ -196,6 +221,8 @@ def main():
     p.add_argument("--cut", type=int, default=8, help="rows of history under the cut")
     p.add_argument("--update-docs", action="store_true", help="write the table to docs/ instead of runs/")
     p.add_argument("--tag", default="", help="adds _TAG to the output's name")
+    p.add_argument("--driver", choices=["scripted", "agent"], default="scripted",
+                   help="who acts: the scripted driver, or the agent itself (sampled actions; tag _agent)")
     o = p.parse_args()
     if o.episodes < 1 or not 1 <= o.cut <= PAD:
         sys.exit(f"--episodes must be positive and --cut in 1..{PAD}")
@@ -207,13 +234,15 @@ def main():
     if agent.args.env_id != "HiddenOrderBalls-v0":
         sys.exit(f"checkpoint: {o.checkpoint} was trained on {agent.args.env_id}, not HiddenOrderBalls-v0")
     n = env.unwrapped.num_balls
-    data = drive(env, o.episodes)
+    torch.manual_seed(0)
+    data = drive(env, o.episodes, policy=AgentPolicy(module, agent, env) if o.driver == "agent" else None)
+    groups = read_probe(o.algo, agent, data, n, o.cut, seen=True)
+    who = "scripted" if o.driver == "scripted" else "the agent's own (sampled actions)"
     text = (f"Memory probe, {o.algo}, {o.checkpoint}: one prior step's predicted reward (mean of 32 samples), "
-            f"{o.episodes} scripted episodes with {n} balls\n\n" + report(read_probe(o.algo, agent, data, n, o.cut),
-                                                                        o.cut))
+            f"{o.episodes} episodes with {n} balls, {who}\n\n" + report(groups, o.cut))
     print(text)
     root = os.path.join(os.path.dirname(__file__), "..")
-    tag = f"_{o.tag}" if o.tag else ""
+    tag = "".join(f"_{t}" for t in (o.tag, "agent" if o.driver == "agent" else "") if t)
     name = f"{n}balls{tag}_seed{agent.args.seed}.txt"
     out = (os.path.join(root, "docs", o.algo, f"memory_probe_{name}") if o.update_docs
            else os.path.join(root, "runs", "memory_probe", f"{o.algo}_{name}"))

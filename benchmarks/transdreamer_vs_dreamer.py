@@ -6,6 +6,7 @@
     python benchmarks/transdreamer_vs_dreamer.py health TASK ALGO       # each metric's range at 5k, 20k, 40k steps
     python benchmarks/transdreamer_vs_dreamer.py references             # random policy and experts, 2-4 balls
     python benchmarks/transdreamer_vs_dreamer.py frames TASK [SEED]     # both models imagine the same episode
+    python benchmarks/transdreamer_vs_dreamer.py frames DREAMER.pt TRANSDREAMER.pt   # the same from checkpoints
 
 Every command writes (and `plot` reads) runs/docs/, the layout of docs/; add --update-docs to refresh the committed
 copies in docs/ instead. Below, docs/ stands for either.
@@ -22,9 +23,9 @@ settings of one seed do not collide. `plot` draws evaluation return (and success
 seed of both agents, thin, with their mean thick and the reference policies as horizontal lines, into
 docs/transdreamer/{task name}.png, and prints mean +- std over seeds of the final evaluation and of the area
 under the return curve. `references` prints the reference table of docs/envs.md (500 episodes each). `frames`
-loads both runs' final checkpoints, walks one episode with a scripted policy (the wrong ball first, then the
-hidden order) and draws the real frames over each model's open-loop prediction: docs/transdreamer/{task
-name}_frames.png.
+loads both runs' final checkpoints (or the two checkpoint files given, e.g. those in checkpoints/), walks one
+episode with a scripted policy (the wrong ball first, then the hidden order) and draws the real frames over each
+model's open-loop prediction: docs/transdreamer/{task name}_frames.png.
 """
 
 import csv
@@ -299,13 +300,19 @@ def scripted_plan(env, seed, steps=40):
     return plan
 
 
-def frames(task, seed=0):
+def frames(task, seed=0, files=None):
     import numpy as np
     from hidden_order_world_model_diagnostics import load_agent
 
+    files = files or [f"runs/bench_{algo}_{task}_seed{seed}/checkpoint.pt" for algo in ("dreamer", "transdreamer")]
+    for path in files:
+        if not os.path.isfile(path):
+            sys.exit(f"frames: no checkpoint at {path}")
     rows, plan, episode_seed = [], None, 30_000
-    for name in ("Dreamer", "TransDreamer"):
-        module, agent, env, _ = load_agent(name.lower(), f"runs/bench_{name.lower()}_{task}_seed{seed}/checkpoint.pt")
+    for name, path in zip(("Dreamer", "TransDreamer"), files):
+        module, agent, env, _ = load_agent(name.lower(), path)
+        if task is None:  # from the checkpoints
+            task, seed = f"balls{agent.args.num_balls}", agent.args.seed
         plan = plan or scripted_plan(env, episode_seed)
         real, pred = module.open_loop_prediction(agent, env, "cpu", episode_seed, steps=len(plan) + 1, plan=plan)
         rows = rows or [("real", real)]
@@ -348,6 +355,8 @@ if __name__ == "__main__":
         curves(*sys.argv[2:])
     elif sys.argv[1:] == ["references"]:
         print_references()
+    elif len(sys.argv) == 4 and sys.argv[1] == "frames" and sys.argv[2].endswith(".pt"):
+        frames(None, files=sys.argv[2:4])
     elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
         frames(sys.argv[2], int(sys.argv[3]) if len(sys.argv) == 4 else 0)
     else:

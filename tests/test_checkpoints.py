@@ -1,7 +1,7 @@
 """The pretrained models in checkpoints/ load with each script's own --eval-only and act better than chance.
 
-Each evaluates one episode from `--resume PATH --eval-only` alone (plus the planning flags checkpoints/README.md
-gives), so the training settings must come from the checkpoint. The bars are the environments' chance levels, far
+Each evaluates one episode from `--resume PATH --eval-only` alone, so the training settings (planning flags
+included) must come from the checkpoint. The bars are the environments' chance levels, far
 below what the trained models score: CartPole-v1's random policy lasts about 22 steps; FourRooms-v0's random walk
 reaches its goal in 35% of the episodes; HiddenOrderBalls-v0's with 2 balls returns 2.1 (6 is one completed round:
 both balls in order, 3 each); on CarFollowing-v0 a crash costs -100, so a return above 0 means the episode ended
@@ -20,13 +20,12 @@ import trajectory_transformer
 import transdreamer
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
-CHECKPOINTS = {  # file: (script, planning flags as checkpoints/README.md gives them, the least return of one episode)
-    "dreamer_cartpole_seed0.pt": (dreamer, {}, 100.0),
-    "dreamer_hidden_order_2balls_seed0.pt": (dreamer, {}, 6.0),
-    "transdreamer_cartpole_seed0.pt": (transdreamer, {}, 100.0),
-    "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, {"decode": "sample", "cdf_act": 0.3},
-                                                        1.0),
-    "splt_car_following_3k_seed0.pt": (splt, {}, 0.0),
+CHECKPOINTS = {  # file: (script, the least return of one episode)
+    "dreamer_cartpole_seed0.pt": (dreamer, 100.0),
+    "dreamer_hidden_order_2balls_seed0.pt": (dreamer, 6.0),
+    "transdreamer_cartpole_seed0.pt": (transdreamer, 100.0),
+    "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, 1.0),
+    "splt_car_following_3k_seed0.pt": (splt, 0.0),
 }
 
 
@@ -43,14 +42,13 @@ def test_every_checkpoint_is_listed_and_small():
 
 @pytest.mark.parametrize("name", sorted(CHECKPOINTS))
 def test_checkpoint_evaluates(name, tmp_path):
-    module, planning, least = CHECKPOINTS[name]
+    module, least = CHECKPOINTS[name]
     path = os.path.join(ROOT, "checkpoints", name)
     saved = torch.load(path, weights_only=True)["args"]
     assert set(saved) == {f.name for f in dataclasses.fields(module.Args)}  # trained at today's flags
     # `--resume PATH --eval-only` and nothing else: the settings left at their defaults come from the checkpoint
-    args = module.Args(resume=path, eval_only=True, eval_episodes=1, threads=1, run_dir=str(tmp_path / "eval"),
-                       **planning)
+    args = module.Args(resume=path, eval_only=True, eval_episodes=1, threads=1, run_dir=str(tmp_path / "eval"))
     out = module.main(args)
     assert out["eval_return"] >= least
-    free = module.RESUMABLE + getattr(module, "PLANNING", ())  # the settings the command line keeps
+    free = module.RESUMABLE  # the settings the command line keeps
     assert {k: getattr(args, k) for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}

@@ -673,6 +673,10 @@ def test_eval_only_evaluates_a_checkpoint_with_other_planning_flags(tmp_path, ca
     assert first["step"] == 240 and np.isfinite(first["eval_return"]) and first["eval_episodes"] == 2
     assert dreamer.main(args)["eval_return"] == first["eval_return"]  # seeded evaluation: the same episodes
     assert open(ckpt, "rb").read() == before and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
+    saved = torch.load(ckpt, weights_only=True)["args"]  # `--resume X --eval-only` alone: its settings
+    adopted = vars(dreamer.parse_args(["--resume", ckpt, "--eval-only"]))
+    free = dreamer.RESUMABLE
+    assert {k: adopted[k] for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
     assert os.path.isfile(os.path.join(args.run_dir, "eval.json"))
     weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds: the agent's weights and the args
     state = torch.load(ckpt, weights_only=True)

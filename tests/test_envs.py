@@ -508,6 +508,18 @@ def test_memory_probe_labels_match_the_rewards_the_env_pays():
         assert (later & (label == probe.RIGHT)).sum() > 0 and (later & (label == probe.WRONG)).sum() > 0
     assert (data["since"] >= 40).sum() > 0  # the delays put some steps far from the last completed round
 
+    class Expert:  # `--driver agent` drives by a policy: the same labels, here from the expert with memory
+        def reset(self):
+            self.act = probe.hidden_order_expert(env, memory=True, seed=0)
+
+        def __call__(self, obs):
+            return self.act(obs)
+
+    data = probe.drive(env, 10, policy=Expert())
+    for kind, paid in ((probe.RIGHT, 3.0), (probe.CONTROL, 3.0), (probe.WRONG, 0.0), (probe.NONE, 0.0)):
+        assert (data["label"] == kind).sum() > 0, kind
+        np.testing.assert_array_equal(data["reward"][data["label"] == kind], paid)
+
 
 def test_datasets_accept_column_shaped_scalars():
     # D4RL writes some rewards, terminals and timeouts as (N, 1): the same episodes as (N,), or a one-line error

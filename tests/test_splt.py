@@ -310,6 +310,10 @@ def test_eval_only_compares_min_and_max_from_one_model(tmp_path, capsys):
         assert results[aggregate]["step"] == 20 and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
     again = splt.main(_tiny_args(tmp_path / "again", resume=weights_only, eval_only=True, horizon=2))
     assert again["eval_return"] == results["min"]["eval_return"]  # seeded: the same episodes and plans
+    saved = torch.load(weights_only, weights_only=True)["args"]  # `--resume X --eval-only` alone: its settings
+    adopted = vars(splt.parse_args(["--resume", weights_only, "--eval-only"]))
+    free = splt.RESUMABLE
+    assert {k: adopted[k] for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
     with pytest.raises(SystemExit):
         splt.parse_args(["--resume", ckpt, "--eval-only", "--n-embd", "32"])
     assert "--n-embd 16 (now 32)" in capsys.readouterr().err

@@ -420,6 +420,10 @@ def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, ca
     again = tt.main(_tiny_args(tmp_path / "b", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
     assert first["step"] == 40 and first["eval_return"] == again["eval_return"]
     assert not os.path.exists(os.path.join(tmp_path / "a" / "run", "checkpoint.pt"))
+    saved = torch.load(ckpt, weights_only=True)["args"]  # `--resume X --eval-only` alone: its settings
+    adopted = vars(tt.parse_args(["--resume", ckpt, "--eval-only"]))
+    free = tt.RESUMABLE
+    assert {k: adopted[k] for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
     for argv, message in ((["--horizon", "3"], "must fit in the 4 transitions"), (["--n-bins", "8"], "--n-bins 16")):
         with pytest.raises(SystemExit):
             tt.parse_args(["--resume", ckpt, "--eval-only", "--n-bins", "16", "--context", "2", "--horizon", "2",
