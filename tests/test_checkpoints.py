@@ -24,6 +24,7 @@ CHECKPOINTS = {  # file: (script, the least return of one episode)
     "dreamer_cartpole_seed0.pt": (dreamer, 100.0),
     "dreamer_hidden_order_2balls_seed0.pt": (dreamer, 6.0),
     "transdreamer_cartpole_seed0.pt": (transdreamer, 100.0),
+    "transdreamer_hidden_order_2balls_seed0.pt": (transdreamer, 6.0),
     "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, 1.0),
     "splt_car_following_3k_seed0.pt": (splt, 0.0),
 }
