@@ -26,7 +26,8 @@ import envs  # noqa: E402
 import splt  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
-TT_FLAGS = ["--n-layer", "4", "--n-embd", "64", "--batch-size", "64", "--train-steps", "2000", "--warmup", "200", "--beam-width", "32"]
+TT_FLAGS = ["--n-layer", "4", "--n-embd", "64", "--batch-size", "64", "--train-steps", "2000", "--warmup", "200",
+            "--beam-width", "32"]
 
 
 class RecomputePlanner(splt.Planner):
