@@ -189,7 +189,7 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now, free = dataclasses.asdict(args), RESUMABLE
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
+    if args.eval_only:  # every setting left at its default is the checkpoint's: `--resume X --eval-only` suffices
         default = dataclasses.asdict(Args())
         now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)

@@ -1,12 +1,14 @@
 """Memory probe: does a trained world model's prior know which ball pays next once the order has been seen?
 
-    python benchmarks/hidden_order_memory_probe.py dreamer runs/bench_dreamer_balls3_seed0/checkpoint.pt
+    python benchmarks/hidden_order_memory_probe.py dreamer checkpoints/dreamer_hidden_order_2balls_seed0.pt
     python benchmarks/hidden_order_memory_probe.py transdreamer CHECKPOINT [--cut 8] [--update-docs]
+    python benchmarks/hidden_order_memory_probe.py dreamer CHECKPOINT --driver agent   # the agent's own episodes
 
-Drives scripted HiddenOrderBalls episodes (the checkpoint's ball count and view; seeds 20000-...): in the first
-round the expert with memory (benchmarks/hidden_order_expert.py) discovers the order by trial; once a round is
-complete the order has been seen, and from then on, at each position of the order, the driver steps onto the right
-ball or, with probability 1/2, onto a wrong one (every ball reappears and the round restarts). The model filters
+Drives scripted HiddenOrderBalls episodes (`--driver agent`: the agent acts, labelled alike; the checkpoint's
+ball count and view; seeds 20000-...): in the first round the expert with memory (benchmarks/hidden_order_expert.py)
+discovers the order by trial; once a round is complete the order has been seen, and from then on, at each
+position of the order, the driver steps onto the right ball or, with probability 1/2, onto a wrong one (every ball
+reappears and the round restarts). The model filters
 the real frames and the driver's actions as it does when acting (Dreamer: the whole episode; TransDreamer: the last
 T - 1 tokens) and, at each step onto a ball, reads one step of the prior (what imagination sees: h_t from the
 history and the action, z_t ~ p(z_t | h_t), 32 samples) and the reward head on it. Every step onto a ball is

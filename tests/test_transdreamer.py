@@ -632,10 +632,10 @@ def test_eval_only_evaluates_a_checkpoint_without_training(tmp_path, capsys):
     assert first["step"] == 240 and np.isfinite(first["eval_return"])
     assert td.main(args)["eval_return"] == first["eval_return"]
     assert not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
-    with pytest.raises(SystemExit):
-        td.parse_args(["--resume", ckpt, "--eval-only", "--n-layer", "3"])
     saved = torch.load(ckpt, weights_only=True)["args"]  # `--resume X --eval-only` alone: its settings
     adopted = vars(td.parse_args(["--resume", ckpt, "--eval-only"]))
     free = td.RESUMABLE
     assert {k: adopted[k] for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
+    with pytest.raises(SystemExit):
+        td.parse_args(["--resume", ckpt, "--eval-only", "--n-layer", "3"])
     assert "--n-layer 2 (now 3)" in capsys.readouterr().err
