@@ -24,7 +24,9 @@ tokens of context; Dreamer: re-filtered from a zero state `--cut` steps back): s
 the part that disappears under the cut. The last columns read the reward head on posterior samples instead (the
 frame x_t seen): a low prior beside a high posterior is a prior that does not foresee the reward, a low posterior
 a reward head that does not know it; and on the prior's mode (each categorical's most likely class): a high mode
-beside a low sample mean is a prior whose likeliest outcome is right but whose samples spread. Writes
+beside a low sample mean is a prior whose likeliest outcome is right but whose samples spread. The frame errors
+(squared error per pixel in [0, 1] of the decoded frame against x_t) of the prior's mode beside the posterior's
+say whether the prior foresees the frame the step leads to. Writes
 runs/memory_probe/{algo}_{n}balls_seed{k}.txt; --update-docs writes docs/{algo}/memory_probe_{n}balls_seed{k}.txt
 instead (--tag NAME adds _NAME to the name).
 """
@@ -139,10 +141,11 @@ def acting_length(algo, agent):
 
 
 @torch.no_grad()
-def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256, seen=False, mode=False):
+def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256, seen=False, mode=False, frames=False):
     """Mean reward head over `samples` one-step prior samples at each row of `rows` (predicting r_t before x_t
     is seen; `seen`: posterior samples, x_t seen; `mode`: the prior's mode, each categorical's most likely
-    class), the model filtering the `length` rows up to it: windows of the data as in training."""
+    class; `frames`: the decoded frame's squared error per pixel against x_t instead of the reward), the model
+    filtering the `length` rows up to it: windows of the data as in training."""
     wm = agent.wm
     core = wm.rssm if algo == "dreamer" else wm.tssm
     needed = np.unique((np.asarray(rows)[:, None] - length + 1 + np.arange(length)).ravel())
@@ -157,7 +160,12 @@ def prior_rewards(algo, agent, data, rows, length, samples=32, chunk=256, seen=F
                               torch.as_tensor(data["is_first"][idx]).float())
         h, prior = states["h"][:, -1], states["post" if seen else "prior"][:, -1]
         z = core.sample(prior, mode=True)[None] if mode else core.sample(prior.expand(samples, -1, -1))  # (S, N, z)
-        out.append(wm.reward(torch.cat([h.expand(len(z), -1, -1), z], -1)).squeeze(-1).mean(0))
+        feat = torch.cat([h.expand(len(z), -1, -1), z], -1)
+        if frames:  # pixels in [0, 1]
+            x = torch.as_tensor(data["obs"][idx[:, -1]]).float() / 255.0
+            out.append((wm.decoder(feat.flatten(0, 1)).unflatten(0, feat.shape[:2]) - x).pow(2).flatten(2).mean((0, 2)))
+        else:
+            out.append(wm.reward(feat).squeeze(-1).mean(0))
     return torch.cat(out).numpy() if out else np.zeros(0)
 
 
@@ -185,20 +193,21 @@ def probe_rows(data, num_balls, cap=None, seed=0):
 
 def read_probe(algo, agent, data, num_balls, cut, cap=None, seen=False):
     """{group: (mean prediction with the acting context, with the history cut, steps[, on the posterior, on the
-    prior's mode])}."""
+    prior's mode, the frame error of the prior's mode, of the posterior's mode])}."""
     torch.manual_seed(0)  # the posterior and prior samples: the same table on every run
     full, out, groups = acting_length(algo, agent), {}, probe_rows(data, num_balls, cap)
     for name, rows in groups.items():
         if len(rows) == 0:
-            out[name] = (float("nan"), float("nan"), 0) + ((float("nan"),) * 2 if seen else ())
+            out[name] = (float("nan"), float("nan"), 0) + ((float("nan"),) * 4 if seen else ())
             continue
         out[name] = (float(prior_rewards(algo, agent, data, rows, full).mean()),
                      float(prior_rewards(algo, agent, data, rows, cut).mean()), len(rows))
         if seen:  # the same context, the frame x_t seen: does the reward head know the reward at all?
             out[name] += (float(prior_rewards(algo, agent, data, rows, full, seen=True).mean()),)
-    for name, rows in groups.items() if seen else ():  # the mode last: the sampled columns as without it
+    for name, rows in groups.items() if seen else ():  # the modes last: the sampled columns as without them
         if len(rows):
-            out[name] += (float(prior_rewards(algo, agent, data, rows, full, mode=True).mean()),)
+            out[name] += tuple(float(prior_rewards(algo, agent, data, rows, full, seen=post, mode=True, frames=fr)
+                                     .mean()) for post, fr in ((False, False), (False, True), (True, True)))
     return out
 
 
@@ -207,14 +216,15 @@ TRUE_REWARD = {"right": 3, "wrong": 0, "paid": 0, "control": 3}
 
 def report(groups, cut):
     lines = [f"| steps onto a ball (true reward) | predicted reward | with the history cut to {cut} rows | steps "
-             "| posterior (frame seen) | prior's mode |", "| --- | --- | --- | --- | --- | --- |"]
-    for name, (full, short, n, seen, mode) in groups.items():
+             "| posterior (frame seen) | prior's mode | frame error: prior's mode | posterior's mode |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, (full, short, n, seen, mode, err_prior, err_post) in groups.items():
         kind = name.split(",")[1].strip() if name.startswith("first round") else name.split(",")[0]
         where = name if name.startswith("first round") else f"after the first round, {name}"
         if name == "control":
             where = "control: the last ball of a round (certain without memory)"
-        lines.append(f"| {where} (+{TRUE_REWARD[kind]}) | {full:.2f} | {short:.2f} | {n} | {seen:.2f} | {mode:.2f} |"
-                     .replace("(+0)", "(0)"))
+        lines.append(f"| {where} (+{TRUE_REWARD[kind]}) | {full:.2f} | {short:.2f} | {n} | {seen:.2f} | "
+                     f"{mode:.2f} | {err_prior:.4f} | {err_post:.4f} |".replace("(+0)", "(0)"))
     sep = groups["right"][0] - groups["wrong"][0], groups["right"][1] - groups["wrong"][1]
     lines.append(f"\nright minus wrong after the first round: {sep[0]:.2f} (memory would give 3), "
                  f"{sep[1]:.2f} with the history cut")
