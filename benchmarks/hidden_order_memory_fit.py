@@ -18,8 +18,9 @@ real context (the rest of a T-row window, at least 17 rows): image MSE per pixel
 imagined steps onto a ball whose predicted reward is within 1.5 of the true one. Each run writes
 runs/memory_fit/{model}_T{window}_seed{seed}.csv (and a checkpoint it resumes from); `table` joins them, and the
 committed rows of runs not in runs/, into runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs:
-docs/transdreamer/), prints each run every 3000 updates, and the known answers on the held-out steps: 3 / 0 / 3
-with memory, 3 / balls left without.
+docs/transdreamer/), prints each run every 3000 updates, each cell's means over its runs' last 3,000 updates
+(across seeds: mean +- standard deviation), and the known answers on the held-out steps: 3 / 0 / 3 with memory,
+3 / balls left without.
 """
 
 import argparse
@@ -222,6 +223,22 @@ def table(o):
     fig.tight_layout()
     fig.savefig(os.path.join(dest, "memory_fit.png"), dpi=120)
     print(f"wrote {os.path.join(dest, 'memory_fit.csv')} and memory_fit.png")
+    print("\nMeans over the readings of each run's last 3,000 updates, both ends in (mean +- standard deviation over "
+          "seeds):\n"
+          "| model | window | seeds | updates | right - wrong | under the history cut | from rows older than the cut "
+          "| control |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for model, window in cells:
+        late = {}  # seed: (right - wrong, the same under the cut, control), each a mean over the late readings
+        for seed in sorted({r["seed"] for r in rows if (r["model"], int(r["window"])) == (model, window)}):
+            rs = [r for r in rows if (r["model"], int(r["window"]), r["seed"]) == (model, window, seed)]
+            end = max(int(r["updates"]) for r in rs)
+            rs = [r for r in rs if int(r["updates"]) >= end - 3000]
+            late[seed] = (end, *np.mean([[float(r["right"]) - float(r["wrong"]), float(r["right_cut"])
+                                           - float(r["wrong_cut"]), float(r["control"])] for r in rs], 0))
+        v = np.array([x[1:] for x in late.values()])
+        v = np.column_stack([v[:, :2], v[:, 0] - v[:, 1], v[:, 2]])
+        cell = " | ".join(f"{m:.2f} +- {d:.2f}" for m, d in zip(v.mean(0), v.std(0)))
+        print(f"| {model} | {window} | {', '.join(late)} | {', '.join(str(x[0]) for x in late.values())} | {cell} |")
     test = held_out(0)  # the known answers on seed 0's held-out steps, without a model
     rows = probe.probe_rows(test, BALLS)
     left = {k: (3.0 / (BALLS - test["position"][rows[k]])).mean() for k in ("right", "wrong", "control")}
