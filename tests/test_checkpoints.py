@@ -26,6 +26,7 @@ CHECKPOINTS = {  # file: (script, the least return of one episode)
     "transdreamer_cartpole_seed0.pt": (transdreamer, 100.0),
     "transdreamer_hidden_order_2balls_seed0.pt": (transdreamer, 6.0),
     "trajectory_transformer_four_rooms_goal_seed0.pt": (trajectory_transformer, 1.0),
+    "trajectory_transformer_car_following_seed0.pt": (trajectory_transformer, 0.0),
     "splt_car_following_3k_seed0.pt": (splt, 0.0),
     "splt_car_following_seed0.pt": (splt, 0.0),
 }
