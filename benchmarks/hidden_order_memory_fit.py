@@ -224,7 +224,7 @@ def table(o):
     fig.savefig(os.path.join(dest, "memory_fit.png"), dpi=120)
     print(f"wrote {os.path.join(dest, 'memory_fit.csv')} and memory_fit.png")
     print("\nMeans over the readings of each run's last 3,000 updates, both ends in (mean +- standard deviation over "
-          "seeds):\n"
+          "seeds; each seed's in brackets):\n"
           "| model | window | seeds | updates | right - wrong | under the history cut | from rows older than the cut "
           "| control |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
     for model, window in cells:
@@ -237,7 +237,8 @@ def table(o):
                                            - float(r["wrong_cut"]), float(r["control"])] for r in rs], 0))
         v = np.array([x[1:] for x in late.values()])
         v = np.column_stack([v[:, :2], v[:, 0] - v[:, 1], v[:, 2]])
-        cell = " | ".join(f"{m:.2f} +- {d:.2f}" for m, d in zip(v.mean(0), v.std(0)))
+        cell = " | ".join(f"{m:.2f} +- {d:.2f} ({', '.join(f'{x:.2f}' for x in col)})"
+                          for m, d, col in zip(v.mean(0), v.std(0), v.T))
         print(f"| {model} | {window} | {', '.join(late)} | {', '.join(str(x[0]) for x in late.values())} | {cell} |")
     test = held_out(0)  # the known answers on seed 0's held-out steps, without a model
     rows = probe.probe_rows(test, BALLS)
