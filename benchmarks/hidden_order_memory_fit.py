@@ -105,7 +105,8 @@ def held_out(seed, env=None):
     return probe.drive(env, 100, seed=900_000 + 1000 * seed, random_share=0.2, delay_share=0.3)
 
 
-def run(o):
+def build(o):
+    """The script's world model for `o.model` at window `o.window` (B = 512 / T), its args and env."""
     torch.set_num_threads(o.threads) if o.threads else None
     algo = "dreamer" if o.model == "rssm" else "transdreamer"
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
@@ -114,6 +115,14 @@ def run(o):
                               "--seed", str(o.seed), "--prefill", str(max(5000, o.window))])
     torch.manual_seed(o.seed)
     env = envs.make_env(args.env_id, **module.env_kwargs(args))
+    agent = (dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer)(
+        env.observation_space.shape, env.action_space.n, True, args)
+    return algo, module, args, env, agent, f"{o.model}_T{o.window}_seed{o.seed}"
+
+
+def run(o):
+    algo, module, args, env, agent, name = build(o)
+    B = args.batch_size
     t0 = time.time()
     train = probe.drive(env, o.episodes, seed=1000 * o.seed, random_share=0.2, delay_share=0.3)
     test = held_out(o.seed, env)
@@ -122,10 +131,7 @@ def run(o):
           f"({int((train['reward'] > 0).sum())} paying rows), held out: "
           f"{ {k: len(v) for k, v in probe.probe_rows(test, BALLS).items() if k in ('right', 'wrong', 'control')} } "
           f"({time.time() - t0:.0f} s)", flush=True)
-    agent = (dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer)(
-        train["obs"].shape[1:], env.action_space.n, True, args)
     os.makedirs(OUT, exist_ok=True)
-    name = f"{o.model}_T{o.window}_seed{o.seed}"
     path_csv, path_ckpt = os.path.join(OUT, name + ".csv"), os.path.join(OUT, name + ".pt")
     rng, done, wall = np.random.default_rng(o.seed), 0, 0.0
     if os.path.isfile(path_ckpt):  # resume
@@ -248,6 +254,27 @@ def table(o):
           f"{left['wrong']:.2f} / {left['control']:.2f} (right - wrong {left['right'] - left['wrong']:.2f})")
 
 
+def probe_run(o):
+    """The memory probe's whole table (posterior, the prior's mode, frame errors) for a run's last checkpoint."""
+    algo, _, _, env, agent, name = build(o)
+    path = os.path.join(OUT, name + ".pt")
+    if not os.path.isfile(path):
+        sys.exit(f"no checkpoint at {path}: run `hidden_order_memory_fit.py run {o.model} --window {o.window} "
+                 f"--seed {o.seed}` first")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    agent.wm.load_state_dict(state["wm"])
+    agent.eval()
+    groups = probe.read_probe(algo, agent, held_out(o.seed, env), BALLS, CUT, seen=True)
+    text = (f"Memory probe, {name} at {state['updates']} updates, its 100 held-out scripted episodes with {BALLS} "
+            f"balls: one prior step's predicted reward (mean of 32 samples)\n\n" + probe.report(groups, CUT))
+    print(text)
+    out = os.path.join(ROOT, "docs", "transdreamer", f"memory_fit_probe_{name}.txt") if o.update_docs \
+        else os.path.join(OUT, f"{name}_probe.txt")
+    with open(out, "w") as f:
+        f.write(text + "\n")
+    print(f"wrote {out}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -259,13 +286,19 @@ def main():
     r.add_argument("--every", type=int, default=500, help="updates between probe readings")
     r.add_argument("--episodes", type=int, default=1500, help="scripted training episodes")
     r.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    q = sub.add_parser("probe", help="the memory probe's whole table for a run's last checkpoint")
+    q.add_argument("model", choices=["rssm", "tssm"])
+    q.add_argument("--window", type=int, default=32)
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    q.add_argument("--update-docs", action="store_true", help="write to docs/transdreamer/ instead of runs/")
     t = sub.add_parser("table", help="join the runs' CSVs into memory_fit.csv and draw memory_fit.png")
     t.add_argument("--update-docs", action="store_true", help="write to docs/transdreamer/ instead of runs/")
     o = p.parse_args()
     if o.command == "run" and (not HORIZON + 17 <= o.window <= 101 or o.updates < 1 or o.every < 1
                                or o.episodes < 1):
         sys.exit(f"--window must be in {HORIZON + 17}..101, --updates, --every and --episodes positive")
-    run(o) if o.command == "run" else table(o)
+    {"run": run, "probe": probe_run, "table": table}[o.command](o)
 
 
 if __name__ == "__main__":
