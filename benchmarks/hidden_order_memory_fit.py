@@ -3,6 +3,7 @@ the reward, read on held-out episodes with the memory probe.
 
     python benchmarks/hidden_order_memory_fit.py run {rssm,tssm} --window 32 --seed 0 [--updates 15000] [--threads 1]
     python benchmarks/hidden_order_memory_fit.py table [--update-docs]   # every run's CSV: table, CSV and figure
+    python benchmarks/hidden_order_memory_fit.py probe tssm --window 100 --seed 0 [--update-docs]   # probe's table
 
 Data: `--episodes` scripted 3-ball episodes from the memory probe's driver (benchmarks/hidden_order_memory_probe.py:
 the expert with memory finds the order in the first round; after it, a right or (probability 1/2) a wrong ball at
