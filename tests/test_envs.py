@@ -530,3 +530,28 @@ def test_datasets_accept_column_shaped_scalars():
     bad = dict(flat, rewards=np.zeros((len(flat["rewards"]), 2)))
     with pytest.raises(ValueError, match="'rewards' must have shape"):
         envs._validated(bad, "file")
+
+
+def test_memory_probe_reads_the_frame_and_reward_of_the_step_it_labels():
+    # a world model whose decoder draws 0.5 on every pixel and whose reward head says 1.25: the probe's frame error
+    # at a row is then mean((0.5 - x_t / 255)^2) over that row's own frame, and every reward reading is 1.25
+    import hidden_order_memory_probe as probe
+    import torch
+
+    import dreamer
+
+    env = envs.make_env("HiddenOrderBalls-v0", num_balls=2, view="egocentric")
+    data = probe.drive(env, 2)
+    args = dreamer.Args(deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, num_balls=2)
+    agent = dreamer.Dreamer(env.observation_space.shape, env.action_space.n, True, args).eval()
+    with torch.no_grad():
+        for p in [*agent.wm.decoder.parameters(), *agent.wm.reward.parameters()]:
+            p.zero_()
+        agent.wm.decoder.net[-1].bias.fill_(0.5)
+        agent.wm.reward[-1].bias.fill_(1.25)
+    rows = np.flatnonzero(data["label"] != probe.NONE)[:5]
+    want = ((0.5 - data["obs"][rows].astype(np.float64) / 255.0) ** 2).reshape(len(rows), -1).mean(1)
+    for seen in (False, True):
+        got = probe.prior_rewards("dreamer", agent, data, rows, 8, seen=seen, mode=True, frames=True)
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+        np.testing.assert_allclose(probe.prior_rewards("dreamer", agent, data, rows, 8, seen=seen), 1.25, rtol=1e-6)
