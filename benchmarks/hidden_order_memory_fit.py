@@ -235,7 +235,7 @@ def table(o):
           "| model | window | seeds | updates | right - wrong | under the history cut | from rows older than the cut "
           "| control |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
     for model, window in cells:
-        late = {}  # seed: (last update, then the means over its late readings of right - wrong, of it under the cut, control)
+        late = {}  # seed: (last update, late means of right - wrong, of it under the cut, of the control)
         for seed in sorted({r["seed"] for r in rows if (r["model"], int(r["window"])) == (model, window)}):
             rs = [r for r in rows if (r["model"], int(r["window"]), r["seed"]) == (model, window, seed)]
             end = max(int(r["updates"]) for r in rs)
