@@ -555,3 +555,27 @@ def test_memory_probe_reads_the_frame_and_reward_of_the_step_it_labels():
         got = probe.prior_rewards("dreamer", agent, data, rows, 8, seen=seen, mode=True, frames=True)
         np.testing.assert_allclose(got, want, rtol=1e-5)
         np.testing.assert_allclose(probe.prior_rewards("dreamer", agent, data, rows, 8, seen=seen), 1.25, rtol=1e-6)
+
+
+def test_world_model_fit_tells_round_completions_from_rewards_alone():
+    # a run's replay stores only rewards: the k-th +3 of an episode completes a round exactly when k is a multiple
+    # of the number of balls; the env's own progress counter (0 after a completed round) is the truth
+    import hidden_order_memory_probe as probe
+    from hidden_order_world_model_fit import kinds_from_rewards
+
+    for balls in (2, 3):
+        env = envs.make_env("HiddenOrderBalls-v0", num_balls=balls, view="egocentric")
+        rewards, firsts, truth = [], [], []
+        for episode in range(12):
+            obs, _ = env.reset(seed=episode)
+            act = probe.hidden_order_expert(env, memory=episode % 2 == 0, seed=episode)
+            rewards.append(0.0), firsts.append(1.0), truth.append("other")
+            done = False
+            while not done:
+                obs, reward, terminated, truncated, info = env.step(act(obs))
+                done = terminated or truncated
+                rewards.append(reward), firsts.append(0.0)
+                truth.append(("ball" if info["progress"] else "round") if reward > 0 else "other")
+        truth = np.array(truth)
+        assert (truth == "round").sum() > 10 and (truth == "ball").sum() > 10
+        np.testing.assert_array_equal(kinds_from_rewards(np.array(rewards), np.array(firsts), balls), truth)
