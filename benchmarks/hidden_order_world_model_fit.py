@@ -24,10 +24,11 @@ base, flags after `--` override them): its last `--held-out` episodes are the fr
 replay, and the rows are told apart by their rewards alone (the k-th +3 of an episode completes a round when k is a
 multiple of the number of balls; no "start" kind). The run's own world model is read on the same held-out steps
 first (it trained on all of them), so that a fresh fit on the run's data, its updates all on the final replay, can
-be set beside the model the run grew while its replay filled; and both on `--fresh` new episodes that the run's
-agent drives (the memory probe's `--driver agent` episodes, exactly): the probe's control, the prior's mean
-predicted reward for the step onto the last ball. Each reading adds the prior's mean reward over the 32 samples
-after the share above 1.5.
+be set beside the model the run grew while its replay filled (`--grow`: the fit samples only the rows the run's
+replay held at each of its updates, by the run's --prefill, --pretrain and --train-every, then all of them); and
+both on `--fresh` new episodes that the run's agent drives (the memory probe's `--driver agent` episodes,
+exactly): the probe's control, the prior's mean predicted reward for the step onto the last ball. Each reading
+adds the prior's mean reward over the 32 samples after the share above 1.5.
 """
 
 import argparse
@@ -143,9 +144,13 @@ def main():
     p.add_argument("--replay", help="an RL run's checkpoint.pt: train on its replay instead of random steps")
     p.add_argument("--held-out", type=int, default=50, help="with --replay: the run's last episodes, read only")
     p.add_argument("--fresh", type=int, default=100, help="with --replay: new episodes the run's agent drives")
+    p.add_argument("--grow", action="store_true", help="with --replay: sample only the rows the run's replay "
+                                                        "held at each update, as it filled (then all of them)")
     argv = sys.argv[1:]
     split = argv.index("--") if "--" in argv else len(argv)  # after --: the script's own flags (sizes, KL, rates)
     o = p.parse_args(argv[:split])
+    if o.grow and not o.replay:
+        sys.exit("--grow needs --replay: the replay of a run that filled it")
     if o.updates < 1 or o.steps < 1000 or o.every < 1 or o.held_out < 1 or o.fresh < 1:
         sys.exit("--updates, --every, --held-out and --fresh must be positive, --steps at least 1000")
     if o.threads:
@@ -189,8 +194,12 @@ def main():
     if o.replay:  # it trained on every episode of its replay, the held-out ones too
         print(f"the run's own model ({state['counters']['updates']} updates as its replay grew): "
               + report(trained, o.algo, test, ends, train, train_paying, T, fresh), flush=True)
-    start = time.time()
+    rows_per_step = len(state["replay"]["obs"]) / args.total_steps if o.replay else 1  # resets add a row each
+    start, full = time.time(), train.size
     for update in range(1, o.updates + 1):
+        if o.grow:  # the run's replay at its update `update`: the prefill, then train_every steps per update
+            steps = args.train_every * max(0, update - args.pretrain)
+            train.size = min(full, args.prefill + round(steps * rows_per_step))
         batch = train.sample(args.batch_size, T, rng, "cpu", args.reward_windows)  # --reward-windows of the script
         loss, metrics, _ = agent.world_model_loss(batch)
         agent._step("model", loss, agent.wm)

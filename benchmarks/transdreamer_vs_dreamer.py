@@ -181,6 +181,8 @@ def print_references():
 
 def load_runs(task, tag=""):
     """{algo: {seed: rows}} of the evaluated rows of every saved run of `task` (with `tag`)."""
+    if task not in TASK_NAMES:
+        sys.exit(f"unknown task {task!r}: one of {', '.join(TASK_NAMES)}")
     runs = {}
     for algo in ("dreamer", "transdreamer"):
         pattern = os.path.join(DOCS, algo, f"{TASK_NAMES[task]}{'_' + tag if tag else ''}_seed*.csv")
@@ -188,6 +190,9 @@ def load_runs(task, tag=""):
             seed = int(path[:-4].rsplit("_seed", 1)[1])
             rows = [r for r in csv.DictReader(open(path)) if r["eval_return"] != ""]
             runs.setdefault(algo, {})[seed] = rows
+    if not runs:
+        sys.exit(f"no saved run of {task}{' ' + tag if tag else ''} under {os.path.relpath(DOCS, ROOT)}/ "
+                 "(`run` writes there; --update-docs reads docs/)")
     return runs
 
 
