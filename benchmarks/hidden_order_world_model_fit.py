@@ -92,6 +92,10 @@ def run_replay(module, state, held_out):
     """An RL run's replay split into training rows and its last `held_out` episodes, each with its row kinds."""
     data, balls = {k: v.numpy() for k, v in state["replay"].items()}, state["args"]["num_balls"]
     firsts = np.flatnonzero(data["is_first"])
+    rounds = np.bincount(np.cumsum(data["is_first"] > 0)[kinds_from_rewards(data["reward"], data["is_first"], balls)
+                                                         == "round"] - 1, minlength=len(firsts))
+    print(f"the run's replay: {len(firsts)} episodes, {rounds.sum()} completed rounds in {len(data['obs'])} rows; "
+          f"per episode {rounds[:100].mean():.2f} in the first 100, {rounds[-100:].mean():.2f} in the last 100")
     if len(firsts) <= held_out:
         sys.exit(f"--held-out: the run's replay holds {len(firsts)} episodes, not more than {held_out}")
     parts = []
