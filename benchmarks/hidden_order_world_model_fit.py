@@ -132,7 +132,7 @@ def report(agent, algo, test, ends, train, train_ends, T, fresh=None):
     line = "posterior mean/above 1.5/prior above 1.5/prior mean: " + " | ".join(parts)
     if fresh is not None:
         data, rows = fresh
-        torch.manual_seed(0)
+        torch.manual_seed(0)  # the same draws at every reading; training's torch draws restart from here, still seeded
         control = probe.prior_rewards(algo, agent, data, rows, probe.acting_length(algo, agent)).mean()
         line += f" || fresh episodes of the run's agent, the probe's control (prior mean): {control:.2f}"
     return line
