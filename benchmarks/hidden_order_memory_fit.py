@@ -296,9 +296,10 @@ def main():
     t = sub.add_parser("table", help="join the runs' CSVs into memory_fit.csv and draw memory_fit.png")
     t.add_argument("--update-docs", action="store_true", help="write to docs/transdreamer/ instead of runs/")
     o = p.parse_args()
-    if o.command == "run" and (not HORIZON + 17 <= o.window <= 101 or o.updates < 1 or o.every < 1
-                               or o.episodes < 1):
-        sys.exit(f"--window must be in {HORIZON + 17}..101, --updates, --every and --episodes positive")
+    if o.command != "table" and not HORIZON + 17 <= o.window <= 101:
+        sys.exit(f"--window must be in {HORIZON + 17}..101")
+    if o.command == "run" and (o.updates < 1 or o.every < 1 or o.episodes < 1):
+        sys.exit("--updates, --every and --episodes must be positive")
     {"run": run, "probe": probe_run, "table": table}[o.command](o)
 
 

@@ -91,19 +91,18 @@ def kinds_from_rewards(reward, is_first, balls):
 def run_replay(module, state, held_out):
     """An RL run's replay split into training rows and its last `held_out` episodes, each with its row kinds."""
     data, balls = {k: v.numpy() for k, v in state["replay"].items()}, state["args"]["num_balls"]
-    firsts = np.flatnonzero(data["is_first"])
-    rounds = np.bincount(np.cumsum(data["is_first"] > 0)[kinds_from_rewards(data["reward"], data["is_first"], balls)
-                                                         == "round"] - 1, minlength=len(firsts))
+    firsts, kinds = np.flatnonzero(data["is_first"]), kinds_from_rewards(data["reward"], data["is_first"], balls)
+    rounds = np.bincount(np.cumsum(data["is_first"] > 0)[kinds == "round"] - 1, minlength=len(firsts))
     print(f"the run's replay: {len(firsts)} episodes, {rounds.sum()} completed rounds in {len(data['obs'])} rows; "
           f"per episode {rounds[:100].mean():.2f} in the first 100, {rounds[-100:].mean():.2f} in the last 100")
     if len(firsts) <= held_out:
         sys.exit(f"--held-out: the run's replay holds {len(firsts)} episodes, not more than {held_out}")
     parts = []
-    for rows in (slice(0, firsts[-held_out]), slice(firsts[-held_out], len(data["obs"]))):
+    for rows in (slice(0, firsts[-held_out]), slice(firsts[-held_out], len(data["obs"]))):  # cut at an episode start
         replay = module.Replay(rows.stop - rows.start, data["obs"].shape[1:], data["obs"].dtype,
                                data["prev_action"].shape[1])
         replay.load_state_dict({k: torch.from_numpy(v[rows]) for k, v in data.items()})
-        parts.append((replay, kinds_from_rewards(data["reward"][rows], data["is_first"][rows], balls)))
+        parts.append((replay, kinds[rows]))
     return parts
 
 
