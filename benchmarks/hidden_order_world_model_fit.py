@@ -168,6 +168,8 @@ def main():
             sys.exit(f"--replay: {o.replay} is not a readable checkpoint of {o.algo}.py ({type(e).__name__})")
         if "replay" not in state:
             sys.exit(f"--replay: {o.replay} holds weights only; a run's own checkpoint.pt holds its replay")
+        if state["args"].get("env_id") != "HiddenOrderBalls-v0":
+            sys.exit(f"--replay: {o.replay} is a run of {state['args'].get('env_id')}, not of HiddenOrderBalls-v0")
         (train, train_kinds), (test, kinds) = run_replay(module, state, o.held_out)
         default = vars(module.parse_args([]))  # the run's settings, except flags given after --
         vars(args).update({k: v for k, v in state["args"].items() if k in default and vars(args)[k] == default[k]})
