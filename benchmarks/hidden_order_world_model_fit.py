@@ -28,7 +28,9 @@ be set beside the model the run grew while its replay filled (`--grow`: the fit 
 replay held at each of its updates, by the run's --prefill, --pretrain and --train-every, then all of them); and
 both on `--fresh` new episodes that the run's agent drives (the memory probe's `--driver agent` episodes,
 exactly): the probe's control, the prior's mean predicted reward for the step onto the last ball. Each reading
-adds the prior's mean reward over the 32 samples after the share above 1.5.
+adds the prior's mean reward over the 32 samples after the share above 1.5. `--from-run` goes on training the
+run's own world model (its weights and optimiser state) on the final replay instead of a fresh one: whether the
+model the run grew can still reach what a fresh fit reaches on the same data.
 """
 
 import argparse
@@ -149,11 +151,15 @@ def main():
     p.add_argument("--fresh", type=int, default=100, help="with --replay: new episodes the run's agent drives")
     p.add_argument("--grow", action="store_true", help="with --replay: sample only the rows the run's replay "
                                                         "held at each update, as it filled (then all of them)")
+    p.add_argument("--from-run", action="store_true", help="with --replay: go on training the run's own world "
+                                                            "model and its optimiser, not a fresh one")
     argv = sys.argv[1:]
     split = argv.index("--") if "--" in argv else len(argv)  # after --: the script's own flags (sizes, KL, rates)
     o = p.parse_args(argv[:split])
-    if o.grow and not o.replay:
-        sys.exit("--grow needs --replay: the replay of a run that filled it")
+    if (o.grow or o.from_run) and not o.replay:
+        sys.exit("--grow and --from-run need --replay: the checkpoint of a run")
+    if o.grow and o.from_run:
+        sys.exit("--grow and --from-run: the run's own model has already seen its schedule; give one of them")
     if o.updates < 1 or o.steps < 1000 or o.every < 1 or o.held_out < 1 or o.fresh < 1:
         sys.exit("--updates, --every, --held-out and --fresh must be positive, --steps at least 1000")
     if o.threads:
@@ -196,6 +202,9 @@ def main():
           f"held-out steps: " + ", ".join(f"{k} {len(v)}" for k, v in ends.items()), flush=True)
     agent = (dreamer.Dreamer if o.algo == "dreamer" else transdreamer.TransDreamer)(
         train.data["obs"].shape[1:], 4, True, args)
+    if o.from_run:  # the run's weights (actor and critic unused) and its model optimiser's moments
+        agent.load_state_dict(state["agent"])
+        agent.opts["model"].load_state_dict(state["opts"]["model"])
     if o.replay:  # it trained on every episode of its replay, the held-out ones too
         print(f"the run's own model ({state['counters']['updates']} updates as its replay grew): "
               + report(trained, o.algo, test, ends, train, train_paying, T, fresh), flush=True)

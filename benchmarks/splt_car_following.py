@@ -1,11 +1,13 @@
 """SPLT on CarFollowing-v0: robust (min), optimistic (max) and mean plan choice, beside TT and the best IDM driver.
 
-    python benchmarks/splt_car_following.py [--skip-tt] [--checkpoint PATH] [--update-docs] [extra splt.py flags]
+    python benchmarks/splt_car_following.py [--skip-tt] [--checkpoint PATH] [--timing-steps 200] [--update-docs]
+        [extra splt.py flags]
 
 Trains splt.py once on car_following_dataset(100_000) (IDM drivers with headway ~ U(0, 7)), then evaluates the
 same model on the planners' protocol (100 episodes, episode i seeded with i, the lead stops iff i is even) with
 each way of aggregating over world codes. Also trains the Trajectory Transformer on the same data (unless
---skip-tt), times the cached planner against one that recomputes both decoders for every token, and writes
+--skip-tt), times the cached planner against one that recomputes both decoders for every token (over
+--timing-steps env steps each), and writes
 docs/splt/car_following.png (gap to the lead over time in a stop episode where the optimistic choice crashes,
 if any, and in a go episode, min vs max) and docs/splt/car_following.csv (the table). `--checkpoint PATH`
 evaluates a trained run's checkpoint instead of training (its training throughput is then not printed). The
@@ -87,8 +89,14 @@ def main():
     argv = [a for a in sys.argv[1:] if a not in ("--skip-tt", "--update-docs")]
     out_dir = os.path.join(ROOT, *([] if "--update-docs" in sys.argv else ["runs"]), "docs", "splt")
     os.makedirs(out_dir, exist_ok=True)
+    for flag in ("--checkpoint", "--timing-steps"):
+        if flag in argv and (argv.index(flag) + 1 == len(argv) or argv[argv.index(flag) + 1].startswith("--")):
+            sys.exit(f"{flag}: expected a value after it")
     checkpoint = argv.pop(argv.index("--checkpoint") + 1) if "--checkpoint" in argv else None
-    argv = [a for a in argv if a != "--checkpoint"]
+    timing = argv.pop(argv.index("--timing-steps") + 1) if "--timing-steps" in argv else "200"
+    argv = [a for a in argv if a not in ("--checkpoint", "--timing-steps")]
+    if not timing.isdigit() or int(timing) < 1:
+        sys.exit(f"--timing-steps: expected a positive whole number of env steps, got {timing!r}")
     if checkpoint:
         model, args = splt.load_model(checkpoint)
         flags = [f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()
@@ -132,8 +140,8 @@ def main():
         w.writerow(["policy", "mean_return", "crash_rate"])
         w.writerows([(n, round(float(r), 2), round(float(c), 3)) for n, r, c in rows])
 
-    cached = time_planner(splt.Planner(model, args, space))
-    recompute = time_planner(RecomputePlanner(model, args, space))
+    cached = time_planner(splt.Planner(model, args, space), int(timing))
+    recompute = time_planner(RecomputePlanner(model, args, space), int(timing))
     print(f"planning ({2 ** (args.n_world + args.n_policy)} candidates, horizon {args.horizon}, context "
           f"{args.context}): cached {cached * 1000:.1f} ms per step, recompute {recompute * 1000:.1f} ms per step "
           f"(x{recompute / cached:.1f}), {torch.get_num_threads()} torch threads")
