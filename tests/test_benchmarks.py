@@ -37,7 +37,8 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
         shutil.copy(os.path.join(ROOT, name), tmp_path)
     done = subprocess.run([sys.executable, "benchmarks/splt_car_following.py", "--skip-tt", "--checkpoint",
                            "checkpoints/splt_car_following_3k_seed0.pt", "--eval-episodes", "2", "--dataset-steps",
-                           "2000", "--timing-steps", "10", "--threads", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                           "2000", "--timing-steps", "10", "--threads", "1"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "cached" in done.stdout and "recompute" in done.stdout  # both planners timed
     assert {"car_following.png", "car_following.csv"} <= set(os.listdir(tmp_path / "runs" / "docs" / "splt"))
