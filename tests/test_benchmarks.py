@@ -35,6 +35,11 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
         shutil.copytree(os.path.join(ROOT, name), tmp_path / name)
     for name in ("envs.py", "splt.py"):
         shutil.copy(os.path.join(ROOT, name), tmp_path)
+    for argv, message in ((["--checkpoint"], "--checkpoint: expected a value"),
+                          (["--timing-steps", "0"], "--timing-steps: expected a positive whole number")):
+        done = subprocess.run([sys.executable, "benchmarks/splt_car_following.py", "--skip-tt", *argv], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr  # before training
     done = subprocess.run([sys.executable, "benchmarks/splt_car_following.py", "--skip-tt", "--checkpoint",
                            "checkpoints/splt_car_following_3k_seed0.pt", "--eval-episodes", "2", "--dataset-steps",
                            "2000", "--timing-steps", "10", "--threads", "1"],
@@ -43,3 +48,11 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
     assert "cached" in done.stdout and "recompute" in done.stdout  # both planners timed
     assert {"car_following.png", "car_following.csv"} <= set(os.listdir(tmp_path / "runs" / "docs" / "splt"))
     assert not os.path.exists(tmp_path / "docs")  # without --update-docs nothing is written to docs/
+
+
+def test_world_model_fit_refuses_run_flags_without_a_run():
+    tool = os.path.join(ROOT, "benchmarks", "hidden_order_world_model_fit.py")
+    for argv, message in ((["--from-run"], "need --replay"),
+                          (["--replay", "x.pt", "--grow", "--from-run"], "give one of them")):
+        done = subprocess.run([sys.executable, tool, "dreamer", *argv], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr
