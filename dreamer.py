@@ -1,69 +1,35 @@
 """DreamerV2: a world model with discrete latents and an actor-critic trained in its imagination.
 
 Paper: "Mastering Atari with Discrete World Models", Danijar Hafner, Timothy Lillicrap, Mohammad
-Norouzi, Jimmy Ba, 2021, arXiv:2010.02193. Options: DreamerV1's Gaussian latents (`--latent
-gaussian`; "Dream to Control", Hafner et al. 2020, arXiv:1912.01603) and PlaNet's
-cross-entropy-method planner (`--planner cem`; "Learning Latent Dynamics for Planning from Pixels",
-Hafner et al. 2019, arXiv:1811.04551). Reference code checked against: danijar/dreamerv2
-(`dreamerv2/agent.py`, `nets.py`, `configs.yaml`). Docs, results and the measurements behind the
-defaults: docs/dreamer.md. It is DreamerV2 with four DreamerV3 pieces ("Mastering Diverse Domains
-through World Models", Hafner et al. 2023, arXiv:2301.04104), each named where it is used: 1%
-unimix in discrete policies (8), the return indexing (7), the optional symlog critic (9) and return
-normalisation (8).
+Norouzi, Jimmy Ba, 2021, arXiv:2010.02193; an option: DreamerV1's Gaussian latents (`--latent
+gaussian`, arXiv:1912.01603). Reference code: danijar/dreamerv2 (`agent.py`, `nets.py`,
+`configs.yaml`). Docs, results and the reasons for each deviation: docs/dreamer.md.
 
 Implementation details:
- 1. Replay: one row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps from the
-    whole stream, a share `--reward-windows` of them around a nonzero reward; the state is reset at
-    rows with is_first.
- 2. Encoder: bias-free CNN on uint8 images in [0, 1] (padded to a multiple of 8) with a LayerNorm on
-    its output, or an MLP for vectors. Decoder: a unit-variance Gaussian on the pixels.
- 3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]); prior p(z_t | h_t); posterior q(z_t | h_t, e_t); z
-    is `stoch` categoricals of `classes` classes with straight-through gradients, or a diagonal
-    Gaussian (std softplus + 0.1).
- 4. Heads on the features [h_t, z_t]: decoder, reward (unit-variance Gaussian), continuation
-    (Bernoulli logits).
- 5. World-model loss = recon + reward + continuation NLL + kl_scale * kl_loss (balance 0.8, free
-    nats on the batch mean); defaults: the reference's Atari KL setting (scale 0.1, no free nats).
- 6. Imagination from every posterior state of the batch (B*T starts), horizon 15, actor actions; the
-    world model's parameters are frozen (requires_grad off) during behaviour learning.
- 7. lambda_return: R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H, with r_t and
-    d_t = gamma * continuation predicted at s_{t+1}; values from the slow target critic; weights =
-    cumulative discounts.
- 8. Actor: REINFORCE with the target critic as baseline (discrete), backpropagation through the
-    dynamics with a tanh-Gaussian (continuous); entropy bonus in the actor loss only; 1% unimix for
-    discrete policies (DreamerV3); `--return-norm` divides returns by DreamerV3's max(1, EMA of the
-    5-95% range).
- 9. Critic: regression onto R_t (`--symlog-critic`: onto symlog(R_t), values read as symexp); the
-    target critic is a hard copy every 100 updates.
-10. Acting: the posterior is updated with each real frame; sampled actions in training, the mode in
-    evaluation; `--planner cem` replaces the actor by PlaNet's CEM over the model's predicted
-    rewards.
+ 1. Replay: a row per env step (x_t, a_{t-1}, r_t, c_t, is_first_t); the state resets at is_first.
+ 2. Encoder: a bias-free CNN on pixels in [0, 1] with a LayerNorm, or an MLP; Gaussian decoder.
+ 3. RSSM: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]), p(z_t | h_t), q(z_t | h_t, e_t), straight-through.
+ 4. Heads on [h_t, z_t]: decoder, reward (unit-variance Gaussian), continuation (Bernoulli).
+ 5. World-model loss: recon + reward + continuation NLL + kl_scale * kl_loss (balanced, free nats).
+ 6. Imagination from all B*T posterior states, horizon 15, the world model's weights frozen.
+ 7. lambda_return: R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda R_{t+1}), R_H = v_H.
+ 8. Actor: REINFORCE with a baseline (discrete) or dynamics backprop (continuous), entropy bonus.
+ 9. Critic: regression onto R_t, weighted by cumulative discounts; slow copy every 100 updates.
+10. Acting: the posterior filters each frame; sampled actions in training, the mode in evaluation.
 
-Deviations from the paper and the reference code:
- - `--reward-windows 0.5`: half the windows drawn around a nonzero reward (paper: uniform), for
-   sparse rewards.
- - HiddenOrderBalls' `--view egocentric`: 7x7 cells centred on the agent, fixed orientation
-   (MiniGrid's view is in front of the agent and turns with it).
- - Pixels in [0, 1] (reference: [-0.5, 0.5]), bias-free convs and a LayerNorm: an empty frame
-   encodes to 0.
- - Decoder: a linear layer onto a half-resolution grid, one transposed conv, one conv (reference:
-   transposed convs from 1x1), which places small sprites sooner.
- - Small networks (GRU 128, MLPs 2 x 128, 16 x 16 latents, CNN depth 16, windows 16 x 32), a plain
-   GRUCell and larger learning rates, for a 2-core CPU; the paper's sizes are flags.
+Deviations from the paper and the reference code (one line each; the reasons on the docs page):
+ - `--reward-windows 0.5`: half of each batch's windows hold a nonzero reward (paper: uniform).
+ - HiddenOrderBalls through `--view egocentric`: 7x7 cells around the agent, fixed orientation.
+ - Pixels in [0, 1] with bias-free convs and a LayerNorm (reference: [-0.5, 0.5], biases).
+ - Decoder: a linear layer onto a half-resolution grid, then convs (reference: deconvs from 1x1).
+ - Small networks (GRU 128, 16 x 16 latents, batch 16 x 32), a plain GRUCell, larger rates.
  - AdamW decays weights by (1 - lr * 1e-6) per step (reference: by (1 - 1e-6)).
- - The "Atari setting" is its KL part only: the reference also scales the discount loss by 5, uses
-   gamma 0.999 and tanh reward clipping.
- - Return indexing: pi(s_t) is paired with R_t built from r and d predicted at s_{t+1} (DreamerV3's
-   indexing); DreamerV2's code uses reward[:-1], disc[:-1] and target[1:] with eq. 4.
- - Windows may cross episode boundaries (the state resets at is_first) instead of being cut inside
-   episodes.
- - Entropy bonus 3e-2 (reference: 1e-3 Atari, 1e-4 DMC) with unimix: at 3e-3 the policy collapsed on
-   this task.
- - The tanh-Gaussian's entropy is a one-sample estimate, -log pi(a|s); its std starts near 1
-   (DreamerV1: 5).
- - `--latent gaussian` keeps the balanced KL and the --kl-* flags; DreamerV1's plain KL(q || p) with
-   3 free nats has the gradient of `--kl-balance 0.5 --kl-scale 2 --kl-free 3`.
- - CEM: 12 steps x 200 candidates x 5 iterations (PlaNet: 12 x 1000 x 10).
+ - Only the KL part of the reference's Atari setting (not its discount scale, gamma, reward tanh).
+ - DreamerV3's return indexing: r_t, d_t predicted at s_{t+1} (DreamerV2 shifts R by one step).
+ - Windows may cross episode boundaries (the state resets at is_first) instead of being cut.
+ - Entropy bonus 3e-2 with DreamerV3's 1% unimix (reference: 1e-3 Atari, 1e-4 DMC, no unimix).
+ - The tanh-Gaussian's entropy is a one-sample estimate, -log pi(a|s); its std starts near 1.
+ - `--latent gaussian` keeps the balanced KL (DreamerV1: plain KL(q || p) with 3 free nats).
 """
 
 import argparse
@@ -92,25 +58,20 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
-def flag(name):
-    """The command-line flag of an Args field: batch_size -> --batch-size."""
-    return "--" + name.rstrip("_").replace("_", "-")
-
-
 @dataclass
 class Args:
-    env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
+    env_id: str = arg("HiddenOrderBalls-v0", "an id envs.make_env knows (the project's, MuJoCo...)")
     num_balls: int = arg(2, "HiddenOrderBalls-v0 only: balls in the hidden order")
-    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent) | full")
+    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 cells) | full")
     seed: int = arg(0, "seeds random, numpy, torch, the env and its action space")
     device: str = arg("auto", "auto | cpu | cuda")
     total_steps: int = arg(40_000, "environment steps")
-    prefill: int = arg(5_000, "random-policy replay rows before training (env steps + a reset row per episode)")
+    prefill: int = arg(5_000, "replay rows of random actions before training (steps and resets)")
     pretrain: int = arg(100, "updates on the prefill data before the agent acts")
     train_every: int = arg(5, "environment steps per update")
     batch_size: int = arg(16, "sequences per update (B)")
     seq_len: int = arg(32, "steps per sequence (T)")
-    reward_windows: float = arg(0.5, "share of each batch's windows drawn to hold a nonzero reward (paper: 0)")
+    reward_windows: float = arg(0.5, "share of windows that hold a nonzero reward (paper: 0)")
     deter: int = arg(128, "GRU state size")
     stoch: int = arg(16, "latent variables (DreamerV2: 32)")
     classes: int = arg(16, "classes per latent variable (categorical latents; DreamerV2: 32)")
@@ -118,106 +79,26 @@ class Args:
     hidden: int = arg(128, "MLP width")
     cnn_depth: int = arg(16, "channels of the first conv layer")
     kl_balance: float = arg(0.8, "alpha: weight of the prior side of the KL")
-    kl_free: float = arg(0.0, "free nats, applied to the batch-mean KL (the reference: 0 for Atari, 1 for DMC)")
+    kl_free: float = arg(0.0, "free nats on the batch-mean KL (the reference: 0 Atari, 1 DMC)")
     kl_scale: float = arg(0.1, "weight of the KL term (the reference: 0.1 for Atari, 1 for DMC)")
     horizon: int = arg(15, "imagination horizon H")
     gamma: float = arg(0.99, "discount")
     lambda_: float = arg(0.95, "lambda of the lambda-returns")
-    actor_entropy: float = arg(3e-2, "entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)")
-    actor_unimix: float = arg(0.01, "DreamerV3: discrete policies mix this share of uniform into their probabilities")
-    return_norm: bool = arg(False,
-                            "DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)")
-    symlog_critic: bool = arg(False,
-                              "DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)")
+    actor_entropy: float = arg(3e-2, "entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC)")
+    actor_unimix: float = arg(0.01, "DreamerV3: share of uniform mixed into discrete policies")
     target_every: int = arg(100, "updates between slow-critic copies")
     model_lr: float = arg(1e-3, "world-model learning rate")
     actor_lr: float = arg(2e-4, "actor learning rate")
     critic_lr: float = arg(3e-4, "critic learning rate")
-    planner: str = arg("actor", "actor (Dreamer) | cem (PlaNet: plan with the model, no actor)")
-    cem_horizon: int = arg(12, "CEM planning horizon")
-    cem_candidates: int = arg(200, "action sequences per CEM iteration")
-    cem_top: int = arg(20, "elites refit per iteration")
-    cem_iters: int = arg(5, "CEM iterations per env step")
     eval_every: int = arg(5_000, "environment steps between evaluations")
     eval_episodes: int = arg(50, "episodes per evaluation (mode actions; the docs' tables use 50)")
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model, no training; unset "
+                                 "settings are the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
-
-
-POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
-            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
-            "log_every", "checkpoint_every", "cem_horizon", "cem_candidates", "cem_top", "cem_iters"]
-NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy"]
-CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric"),
-           "latent": ("categorical", "gaussian"), "planner": ("actor", "cem")}
-
-
-def validate(args):
-    """Raise ValueError naming the flag for any nonsensical value."""
-    for name in POSITIVE:
-        if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
-    for name in ["model_lr", "actor_lr", "critic_lr"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    for name in ["kl_balance", "gamma", "lambda_", "reward_windows"]:
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
-    for name in NON_NEGATIVE:
-        if getattr(args, name) < 0:
-            raise ValueError(f"{flag(name)} must be non-negative, got {getattr(args, name)}")
-    if not 0 <= args.actor_unimix < 1:
-        raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
-    if args.prefill < args.seq_len:
-        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
-    for name, allowed in CHOICES.items():
-        if getattr(args, name) not in allowed:
-            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
-                             f"got {getattr(args, name)!r}")
-    if args.cem_top > args.cem_candidates:  # the elites are a subset of the candidates
-        raise ValueError(f"--cem-top ({args.cem_top}) must not exceed --cem-candidates "
-                         f"({args.cem_candidates})")
-    if args.env_id not in gym.registry:
-        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
-                         f"InvertedPendulum-v5 or Pendulum-v1")
-    if args.env_id == "HiddenOrderBalls-v0" and not 1 <= args.num_balls <= len(envs.BALL_COLOURS):
-        raise ValueError(f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
-    if args.eval_only and not args.resume:
-        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
-    if args.resume and not os.path.isfile(args.resume):
-        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
-
-
-RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
-             "checkpoint_every", "eval_only")  # settings a resumed run may change
-PLANNING = ("planner", "cem_horizon", "cem_candidates", "cem_top", "cem_iters")  # --eval-only may change these
-
-
-def check_resume(args):
-    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
-    try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
-    now = dataclasses.asdict(args)
-    free = RESUMABLE + (PLANNING if args.eval_only else ())
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
-        vars(args).update(now)
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- networks ---------------------------------------
@@ -239,12 +120,13 @@ class Encoder(nn.Module):
             c, h, w = obs_shape
             self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
             self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
-            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the final LayerNorm
-            # scales up what the few sprite pixels change instead of a constant that would swamp them.
+            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the
+            # LayerNorm scales up what the few sprite pixels change, not a constant.
             self.net = nn.Sequential(
                 nn.Conv2d(c, depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, d, H/2, W/2)
                 nn.Conv2d(depth, 2 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 2d, H/4, W/4)
-                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(), nn.Flatten(),  # (B, 4d*H/8*W/8)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 4d, H/8, W/8)
+                nn.Flatten(),
                 nn.LayerNorm(self.out_dim))
         else:
             self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
@@ -257,9 +139,9 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv (in
-    [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of transposed
-    convolutions; the linear layer puts features on the grid directly.)"""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid (it places small
+    sprites sooner than a deep stack of deconvolutions), one transposed conv up, one conv, in [0, 1]
+    units; vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -283,13 +165,13 @@ class Decoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """Recurrent state-space model: deterministic h (GRU) plus stochastic z (categorical or Gaussian)."""
+    """Recurrent state-space model: deterministic h (a GRU), stochastic z (categorical or Gaussian)."""
 
     def __init__(self, embed_dim, act_dim, deter, stoch, classes, hidden, latent):
         super().__init__()
         self.deter, self.stoch, self.classes, self.latent = deter, stoch, classes, latent
         self.z_dim = stoch * classes if latent == "categorical" else stoch
-        stats = stoch * classes if latent == "categorical" else 2 * stoch  # logits, or (mean, raw std)
+        stats = stoch * classes if latent == "categorical" else 2 * stoch  # logits or (mean, raw std)
         self.img_in = nn.Sequential(nn.Linear(self.z_dim + act_dim, hidden), nn.ELU())
         self.gru = nn.GRUCell(hidden, deter)
         self.prior_net = mlp(deter, hidden, stats, layers=1)
@@ -299,7 +181,7 @@ class RSSM(nn.Module):
         return torch.zeros(batch, self.deter, device=device), torch.zeros(batch, self.z_dim, device=device)
 
     def sample(self, stats, mode=False):
-        """z from the prior's or posterior's statistics; straight-through one-hot for categorical latents."""
+        """z from the prior's or posterior's statistics; straight-through for categorical latents."""
         if self.latent == "categorical":
             logits = stats.reshape(*stats.shape[:-1], self.stoch, self.classes)
             if mode:
@@ -317,19 +199,20 @@ class RSSM(nn.Module):
         return h, self.sample(prior, mode=not sample), prior
 
     def obs_step(self, h, z, action, embed, sample=True):
-        """Prior step, then the posterior q(z' | h', e'). Returns (h', z'_post, post_stats, prior_stats)."""
+        """Prior step, then the posterior q(z' | h', e'). Returns (h', z', post_stats, prior_stats)."""
         h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
         prior = self.prior_net(h)
         post = self.post_net(torch.cat([h, embed], -1))
         return h, self.sample(post, mode=not sample), post, prior
 
     def observe(self, embed, prev_action, is_first):
-        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T). Returns h, z, post, prior."""
+        """Filter a window: embed (B, T, E), prev_action (B, T, A), is_first (B, T) -> h, z, post, prior."""
         B, T = embed.shape[:2]
         h, z = self.initial(B, embed.device)
         out = {"h": [], "z": [], "post": [], "prior": []}
+        # one GRU step per row: the prior from h_t, the posterior from h_t and the frame's embedding
         for t in range(T):
-            keep = 1.0 - is_first[:, t:t + 1]  # episode start: reset the state (and the action) to zeros
+            keep = 1.0 - is_first[:, t:t + 1]  # episode start: state and action reset to zeros
             h, z, post, prior = self.obs_step(h * keep, z * keep, prev_action[:, t] * keep, embed[:, t])
             for k, v in zip(out, (h, z, post, prior)):
                 out[k].append(v)
@@ -346,7 +229,7 @@ class Actor(nn.Module):
 
     def dist(self, feat):
         out = self.net(feat)
-        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A of the probability
+        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A
             probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
             return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
@@ -361,23 +244,24 @@ class Actor(nn.Module):
 
 
 class WorldModel(nn.Module):
-    def __init__(self, obs_shape, act_dim, a):
+    def __init__(self, obs_shape, act_dim, args):
         super().__init__()
-        self.encoder = Encoder(obs_shape, a.cnn_depth, a.hidden)
-        self.rssm = RSSM(self.encoder.out_dim, act_dim, a.deter, a.stoch, a.classes, a.hidden, a.latent)
-        self.feat_dim = a.deter + self.rssm.z_dim
-        self.decoder = Decoder(self.feat_dim, obs_shape, a.cnn_depth, a.hidden)
-        self.reward = mlp(self.feat_dim, a.hidden, 1)
-        self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
+        self.encoder = Encoder(obs_shape, args.cnn_depth, args.hidden)
+        self.rssm = RSSM(self.encoder.out_dim, act_dim, args.deter, args.stoch, args.classes, args.hidden,
+                         args.latent)
+        self.feat_dim = args.deter + self.rssm.z_dim
+        self.decoder = Decoder(self.feat_dim, obs_shape, args.cnn_depth, args.hidden)
+        self.reward = mlp(self.feat_dim, args.hidden, 1)
+        self.cont = mlp(self.feat_dim, args.hidden, 1)  # logits of the continuation flag
 
 
 # ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    """One-hot sample of Categorical(logits) with the probabilities' gradient: z + p - sg(p)."""
     probs = torch.softmax(logits, -1)
-    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse CDF: multinomial is slow
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
-    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: exactly one-hot
+    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: one-hot
 
 
 def gaussian_stats(stats):
@@ -387,7 +271,7 @@ def gaussian_stats(stats):
 
 
 def latent_dist(stats, latent, classes):
-    """The distribution over z given the prior's or posterior's statistics (independent over the variables)."""
+    """The distribution over z given the prior's or posterior's statistics (independent variables)."""
     if latent == "categorical":
         return td.Independent(td.OneHotCategorical(logits=stats.reshape(*stats.shape[:-1], -1, classes)), 1)
     return td.Independent(td.Normal(*gaussian_stats(stats)), 1)
@@ -412,16 +296,6 @@ def kl_loss(post, prior, balance=0.8, free=0.0, latent="categorical", classes=16
     return loss, lhs.detach()
 
 
-def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
-    return torch.sign(x) * torch.log1p(x.abs())
-
-
-def symexp(x):
-    """The inverse of symlog: sign(x) (exp(|x|) - 1)."""
-    return torch.sign(x) * torch.expm1(x.abs())
-
-
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
     R_{t+1}), R_H = v_H.
@@ -433,7 +307,8 @@ def lambda_return(rewards, values, discounts, lambda_):
     .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
     discounted return bootstrapped with v_H.
     """
-    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
+    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
+    # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
     for t in reversed(range(rewards.shape[0])):
         R = rewards[t] + discounts[t] * ((1 - lambda_) * values[t + 1] + lambda_ * R)
@@ -443,7 +318,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    """No parameter of `module` gets a gradient inside the block (gradients flow through it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -464,13 +339,12 @@ class Dreamer(nn.Module):
         self.wm = WorldModel(obs_shape, act_dim, args)
         self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete, args.actor_unimix)
         self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
-        self.register_buffer("return_scale", torch.zeros(()))  # EMA of the returns' 5-95% range (in checkpoints)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
-        self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
-                     "critic": adam(self.critic, args.critic_lr)}
+        opts = [("model", self.wm, args.model_lr), ("actor", self.actor, args.actor_lr),
+                ("critic", self.critic, args.critic_lr)]
+        self.opts = {name: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
+                     for name, module, lr in opts}
         self.updates = 0
-
     def _step(self, name, loss, module):
         self.opts[name].zero_grad(set_to_none=True)
         loss.backward()
@@ -479,86 +353,76 @@ class Dreamer(nn.Module):
 
     def world_model_loss(self, batch):
         """Negative ELBO of a (B, T) window. Returns (loss, metrics, posterior states)."""
-        a, wm = self.args, self.wm
+        args, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
         embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
         states = wm.rssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
         target = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs
-        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
+        # -log N(x; mean, 1) + const, summed over the pixels, averaged over the window
+        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
-        kl, kl_value = kl_loss(states["post"], states["prior"], a.kl_balance, a.kl_free, a.latent, a.classes)
-        loss = recon + reward + cont + a.kl_scale * kl
-        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(), "reward_loss": reward.item(),
-                   "cont_loss": cont.item(), "kl": kl_value.item()}
+        kl, kl_value = kl_loss(states["post"], states["prior"], args.kl_balance, args.kl_free,
+                               args.latent, args.classes)
+        # eq. 2: the negative ELBO with the KL weighted by kl_scale (beta)
+        loss = recon + reward + cont + args.kl_scale * kl
+        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(),
+                   "reward_loss": reward.item(), "cont_loss": cont.item(), "kl": kl_value.item()}
         return loss, metrics, states
 
-    def imagine(self, h, z):
-        """Roll the prior forward `horizon` steps with actor actions. Returns feats (H+1, N, F) and per-step actions,
-        log-probabilities and entropies (H, N, ...) of the policy at s_0 .. s_{H-1}."""
+    def imagine(self, start):
+        """Roll the prior `horizon` steps from start["h"], start["z"] (N, ...) with actor actions.
+        Returns feats (H+1, N, F) and the actions, log-probabilities and entropies (H, N, ...) at s_0 .. s_{H-1}."""
+        h, z = start["h"], start["z"]
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for _ in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
-            action = dist.sample() if self.discrete else dist.rsample()  # rsample: dynamics backprop
+            action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
             logp = dist.log_prob(action)
             h, z, _ = self.wm.rssm.img_step(h, z, action)
             feats.append(torch.cat([h, z], -1))
             actions.append(action)
             logps.append(logp)
-            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one-sample estimate
+            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one sample
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
-    def behaviour_loss(self, h, z, cont_start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
-        a = self.args
+    def behaviour_loss(self, start):
+        """Actor and critic losses (DreamerV2 eq. 5, 6) on trajectories imagined from the N states of
+        `start`; the world model's parameters get no gradient. Returns (actor loss, critic loss, metrics)."""
+        args = self.args
         with frozen(self.wm):
-            feats, actions, logp, ent = self.imagine(h, z)
+            feats, actions, logp, ent = self.imagine(start)
             reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, N)
-            discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, N)
-            value = self.value(self.target_critic, feats)  # v(s_0 .. s_H): (H+1, N)
-            returns = lambda_return(reward, value, discount, a.lambda_)  # (H, N)
+            discount = args.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t (H, N)
+            value = self.target_critic(feats).squeeze(-1)  # slow critic's v(s_0 .. s_H): (H+1, N)
+            returns = lambda_return(reward, value, discount, args.lambda_)  # (H, N)
             # weight_t = c_start * d_0 * ... * d_{t-1}: gamma^t times the chance that s_t is reached
-            weight = torch.cumprod(torch.cat([cont_start[None], discount[:-1]]), 0).detach()
-            scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
+            weight = torch.cumprod(torch.cat([start["cont"][None], discount[:-1]]), 0).detach()
             if self.discrete:  # REINFORCE with the target critic as baseline
-                objective = logp * ((returns - value[:-1]) / scale).detach()
-            else:  # dynamics backpropagation: the gradient of R_t flows through the model into the actions
-                objective = returns / scale
-            actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
-        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # in symlog space with --symlog-critic
-        target = symlog(returns.detach()) if a.symlog_critic else returns.detach()
-        critic_loss = (weight * 0.5 * (value_pred - target).pow(2)).mean()
+                objective = logp * (returns - value[:-1]).detach()
+            else:  # dynamics backprop: the gradient of R_t flows through the model into the actions
+                objective = returns
+            actor_loss = -(weight * (objective + args.actor_entropy * ent)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # v(s_0 .. s_{H-1}): (H, N)
+        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
 
-    def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near 1
-        then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
-        out = critic(feat).squeeze(-1)
-        return symexp(out) if self.args.symlog_critic else out
-
-    def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
-        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
-        low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
-        self.return_scale.mul_(0.99).add_(0.01 * (high - low))
-        return self.return_scale.clamp(min=1.0)
-
     def update(self, batch):
-        """One training step: world model on the batch, then actor and critic from all B*T posterior states."""
+        """One training step: the world model on the batch, then actor and critic from B*T starts."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
-        if self.args.planner == "actor":
-            h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
-            actor_loss, critic_loss, behaviour = self.behaviour_loss(h, z, batch["cont"].flatten())
-            self._step("actor", actor_loss, self.actor)
-            self._step("critic", critic_loss, self.critic)
-            metrics.update(behaviour)
-            if self.updates % self.args.target_every == 0:
-                self.target_critic.load_state_dict(self.critic.state_dict())
+        start = {"h": states["h"].detach().flatten(0, 1), "z": states["z"].detach().flatten(0, 1),
+                 "cont": batch["cont"].flatten()}  # every posterior state of the batch
+        actor_loss, critic_loss, behaviour = self.behaviour_loss(start)
+        self._step("actor", actor_loss, self.actor)
+        self._step("critic", critic_loss, self.critic)
+        metrics.update(behaviour)
+        if self.updates % self.args.target_every == 0:
+            self.target_critic.load_state_dict(self.critic.state_dict())
         self.updates += 1
         return metrics
 
@@ -578,47 +442,8 @@ class Dreamer(nn.Module):
         h, z, prev_action = state
         h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
         feat = torch.cat([h, z], -1)
-        if self.args.planner == "cem":
-            action = self.cem(h, z, explore)
-        else:
-            action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
         return action, (h, z, action)
-
-    @torch.no_grad()
-    def cem(self, h, z, explore):
-        """PlaNet's planner: refit a distribution over action sequences to the top candidates under
-        the model.
-
-        Score of a sequence = sum_t P(still running) * predicted r_t. Continuous actions: a Gaussian
-        per step, clipped to [-1, 1]; discrete actions: a categorical per step refit to the elites'
-        action frequencies.
-        """
-        a, A = self.args, self.act_dim
-        N, H = a.cem_candidates, a.cem_horizon
-        mean, std = torch.zeros(H, A, device=h.device), torch.ones(H, A, device=h.device)
-        probs = torch.full((H, A), 1.0 / A, device=h.device)
-        for _ in range(a.cem_iters):
-            if self.discrete:
-                actions = F.one_hot(torch.multinomial(probs, N, replacement=True).T, A).float()  # (N, H, A)
-            else:
-                actions = (mean + std * torch.randn(N, H, A, device=h.device)).clamp(-1, 1)
-            hh, zz = h.expand(N, -1), z.expand(N, -1)
-            score, alive = torch.zeros(N, device=h.device), torch.ones(N, device=h.device)
-            for t in range(H):
-                hh, zz, _ = self.wm.rssm.img_step(hh, zz, actions[:, t])
-                feat = torch.cat([hh, zz], -1)
-                score += alive * self.wm.reward(feat).squeeze(-1)
-                alive = alive * torch.sigmoid(self.wm.cont(feat)).squeeze(-1)
-            elite = actions[score.topk(a.cem_top).indices]  # (K, H, A)
-            if self.discrete:
-                probs = 0.95 * elite.mean(0) + 0.05 / A  # keep every action possible
-            else:
-                mean, std = elite.mean(0), elite.std(0) + 1e-3
-        if self.discrete:
-            first = torch.multinomial(probs[0], 1) if explore else probs[0].argmax(-1, keepdim=True)
-            return F.one_hot(first, A).float()
-        first = mean[:1] + (0.3 * torch.randn_like(mean[:1]) if explore else 0.0)  # PlaNet's exploration noise
-        return first.clamp(-1, 1)
 
 
 # ------------------------------------------------- data -------------------------------------------
@@ -629,7 +454,8 @@ class Replay:
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
                      "prev_action": np.zeros((capacity, act_dim), np.float32),
-                     "reward": np.zeros(capacity, np.float32), "cont": np.zeros(capacity, np.float32),
+                     "reward": np.zeros(capacity, np.float32),
+                     "cont": np.zeros(capacity, np.float32),
                      "is_first": np.zeros(capacity, np.float32)}
         self.size = 0
 
@@ -641,13 +467,13 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
-        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
+        """B windows of T rows; a share `reward_share` of them holds a nonzero reward at a
+        random position (a deviation for sparse rewards: a uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
         if n:
-            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # the paying row lands anywhere in the window
+            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # anywhere in the window
             starts[:n] = np.clip(rows, 0, self.size - seq_len)
         idx = starts[:, None] + np.arange(seq_len)  # (B, T)
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
@@ -682,12 +508,14 @@ def as_obs(obs):
 
 
 def env_kwargs(args):
-    return {"num_balls": args.num_balls, "view": args.view} if args.env_id == "HiddenOrderBalls-v0" else {}
+    balls = args.env_id == "HiddenOrderBalls-v0"
+    return {"num_balls": args.num_balls, "view": args.view} if balls else {}
 
 
 def evaluate(agent, env, episodes, device, seed):
     """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
-    one). Seeded on its own and torch's generator restored after, so evaluating never changes training."""
+    one). Seeded on its own, torch's generator restored after: evaluating never changes training."""
+    # a generator of its own: evaluating never moves the training draws
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         returns, successes = [], []
@@ -695,7 +523,8 @@ def evaluate(agent, env, episodes, device, seed):
             obs, info = env.reset(seed=seed + i)
             state, total, done = agent.initial_state(device), 0.0, False
             while not done:
-                action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+                x = torch.as_tensor(as_obs(obs), device=device)[None]
+                action, state = agent.act(x, state, explore=False)
                 obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
                 total, done = total + r, terminated or truncated
             returns.append(total)
@@ -705,15 +534,14 @@ def evaluate(agent, env, episodes, device, seed):
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
-    same episode); filter the first `context` frames, then predict the rest open loop (prior only, the episode's real
-    actions). Returns real and predicted observations (steps, ...) as numpy arrays."""
+    """One evaluation episode (mode actions, or `plan`): filter the first `context` frames, then
+    predict the rest open loop (prior only, the real actions). Returns real and predicted frames."""
     obs = as_obs(env.reset(seed=seed)[0])
     frames, actions, state = [obs], [], agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
             action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        else:
+        else:  # the env actions of `plan`: two models can be shown the same episode
             action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
         obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
         obs = as_obs(obs)
@@ -738,15 +566,17 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
 
 
 # ------------------------------------------------- logging and checkpoints ------------------------
-CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
-              "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
+CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
+              "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",
+              "actor_loss", "critic_loss",
               "actor_entropy", "imag_return"]
 
 
 def save_checkpoint(path, agent, replay, counters, rng):
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
     state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
              "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
-             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+             "rng": rngs}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
@@ -774,6 +604,7 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    # the env (seeded with its action space) and a separate env for evaluation episodes
     env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
     eval_env = envs.make_env(args.env_id, **env_kwargs(args))
     space = env.action_space
@@ -781,23 +612,26 @@ def main(args):
     act_dim = space.n if discrete else int(np.prod(space.shape))
     obs_shape = env.observation_space.shape
     agent = Dreamer(obs_shape, act_dim, discrete, args).to(device)
-    replay = Replay(2 * args.total_steps + 2, obs_shape, as_obs(env.observation_space.sample()).dtype, act_dim)
+    obs_dtype = as_obs(env.observation_space.sample()).dtype
+    replay = Replay(2 * args.total_steps + 2, obs_shape, obs_dtype, act_dim)
 
     run_dir = args.run_dir or f"runs/dreamer__{args.env_id}__{args.seed}__{int(time.time())}"
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
-    if args.eval_only:  # the checkpoint's weights (full or weights-only): --eval-episodes episodes, no training
+    if args.eval_only:  # the checkpoint's weights (full or weights-only), no training
         state = torch.load(args.resume, map_location=device, weights_only=True)
         agent.load_state_dict(state["agent"])
         step = state.get("counters", {}).get("step", 0)
         ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
-        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes, run_dir=run_dir)
+        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes,
+                   run_dir=run_dir)
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
             json.dump(out, f, indent=2)
-        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} evaluation episodes"
+        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} episodes"
               + ("" if np.isnan(success) else f", success {success:.2f}"), flush=True)
         return out
+    # training: from scratch, or from a checkpoint's counters, replay and random states
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
@@ -805,7 +639,7 @@ def main(args):
 
     writer = SummaryWriter(run_dir)
     csv_path = os.path.join(run_dir, "metrics.csv")
-    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends its rows
+    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends
     log = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:
         log.writeheader()
@@ -816,8 +650,10 @@ def main(args):
     start, wall0, step0 = time.time(), counters["wall"], counters["step"]
     ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
     final = {}
+    # The loop: act, store the step, learn every `train_every` steps, evaluate, log, checkpoint.
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
+        # act: sampled actions, random ones while the replay fills
         action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
         if replay.size < args.prefill:  # random prefill (the state holds the executed action)
             action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
@@ -833,22 +669,28 @@ def main(args):
             replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
             state, ep_return = agent.initial_state(device), 0.0
 
+        # learn: the first update also runs the `pretrain` updates on the prefill data
         if replay.size >= args.prefill and step % args.train_every == 0:
             for _ in range(args.pretrain if agent.updates == 0 else 1):
-                batch = replay.sample(args.batch_size, args.seq_len, rng, device, args.reward_windows)
+                batch = replay.sample(args.batch_size, args.seq_len, rng, device,
+                                      args.reward_windows)
                 metrics = agent.update(batch)
         wall = wall0 + time.time() - start
+        # evaluate with the mode action, on the eval env and its own seeds
         if step % args.eval_every == 0 or step == args.total_steps:
-            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)
+            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device,
+                                                 10_000 + step)
             pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
             writer.add_scalar("charts/eval_return", eval_return, step)
             writer.add_scalar("charts/eval_success", eval_success, step)
             final = dict(pending_eval, step=step, wall_min=wall / 60)
+        # log: a CSV row, TensorBoard scalars and one printed line
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - step0) / max(time.time() - start, 1e-9)
             row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
                    "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
-                   "train_return": np.mean(recent_returns) if recent_returns else "", **pending_eval,
+                   "train_return": np.mean(recent_returns) if recent_returns else "",
+                   **pending_eval,
                    **{k: round(v, 5) for k, v in metrics.items()}}
             log.writerow(row)
             csv_file.flush()
@@ -857,10 +699,12 @@ def main(args):
             writer.add_scalar("charts/SPS", sps, step)
             mean_return = np.mean(recent_returns) if recent_returns else float("nan")
             parts = [f"step {step}", f"updates {agent.updates}", f"return {mean_return:.2f}"]
-            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]  # no success: not shown
+            # a NaN success (an env without one) is not shown
+            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]
             parts += [f"model {metrics['model_loss']:.2f}"] if metrics else []
             print(" | ".join(parts + [f"{sps:.0f} steps/s"]), flush=True)
             recent_returns, pending_eval = [], {}
+        # checkpoint: weights, optimisers, replay and random states, written atomically
         if step % args.checkpoint_every == 0 or step == args.total_steps:
             counters.update(step=step, updates=agent.updates, wall=wall)
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), agent, replay, counters, rng)
@@ -869,22 +713,94 @@ def main(args):
     return dict(final, updates=agent.updates, run_dir=run_dir, **metrics)
 
 
+# ------------------------------------------------- command line -----------------------------------
+# The flags of Args, their checks and the resume rules; the algorithm is all above.
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
+POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
+            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
+            "log_every", "checkpoint_every"]
+NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy"]
+CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric"),
+           "latent": ("categorical", "gaussian")}
+
+
+RULES = [(POSITIVE, lambda v: v >= 1, "at least 1"),
+         (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),
+         (("kl_balance", "gamma", "lambda_", "reward_windows"), lambda v: 0 <= v <= 1, "in [0, 1]"),
+         (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
+         (("actor_unimix",), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
+
+
+def require(ok, message):
+    """Raise ValueError(message) unless ok."""
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for names, ok, rule in RULES:
+        for name in names:
+            require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
+    for name, allowed in CHOICES.items():
+        require(getattr(args, name) in allowed,
+                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
+    require(args.env_id in gym.registry, f"--env-id: unknown id {args.env_id!r}; try HiddenOrderBalls-v0, "
+            f"InvertedPendulum-v5 or Pendulum-v1")
+    require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),
+            f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes",
+             "log_every", "checkpoint_every", "eval_only")  # settings a resumed run may change
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    now, free = dataclasses.asdict(args), RESUMABLE
+    if args.eval_only:  # every setting left at its default is the checkpoint's
+        default = dataclasses.asdict(Args())
+        now.update({k: v for k, v in saved.items()
+                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        vars(args).update(now)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in free and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
+
+
 def parse_args(argv=None):
+    script = os.path.basename(__file__)
     parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
-                                     epilog="example: python dreamer.py --env-id CartPole-v1 --total-steps 20000\n"
-                                            "docs: docs/dreamer.md",
+                                     epilog=f"example: python {script} --env-id CartPole-v1 --total-steps 4000\n"
+                                            f"docs: docs/{script[:-3]}.md",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                                action=argparse.BooleanOptionalAction)
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
+                                help=help_, action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
             help_ += "" if field.default == "" else f" (default: {field.default})"
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
-                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
-                                kind.__name__.upper())
+            metavar = None if field.name in CHOICES else kind.__name__.upper()
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

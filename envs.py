@@ -7,7 +7,8 @@
 - ``FourRooms-v0``: Sutton's four rooms, the goal in the observation: Trajectory Transformer goal reaching.
 
 Offline data is the D4RL dictionary (``observations``, ``actions``, ``rewards``, ``next_observations``,
-``terminals``, ``timeouts``; one row per transition). ``make_env`` builds these or any Gymnasium id.
+``terminals``, ``timeouts``; one row per transition). ``make_env`` builds these or any Gymnasium id. Reference
+policies: ``hidden_order_expert`` (with or without memory) and ``idm_action``.
 """
 
 import os
@@ -159,6 +160,52 @@ class HiddenOrderBalls(gym.Env):
         img = self._cell_colours().repeat(16, 0).repeat(16, 1)
         img[::16], img[:, ::16] = 40, 40  # grid lines
         return img  # (H, W, 3)
+
+
+def step_towards(u, goal):
+    """(action, cell) of the first step of a shortest path from the agent of the unwrapped env `u` to `goal` around
+    the other visible balls; cell is None when the balls box the agent in (the action then heads for the goal)."""
+    blocked = {u.ball_cells[b] for b in range(u.num_balls) if u.visible[b]} - {goal}
+    parents, frontier = {goal: None}, deque([goal])  # breadth-first search back from the goal
+    while frontier and u.agent_cell not in parents:
+        cell = frontier.popleft()
+        for d_row, d_col in MOVES:
+            nxt = (cell[0] - int(d_row), cell[1] - int(d_col))
+            if 0 <= nxt[0] < u.size and 0 <= nxt[1] < u.size and nxt not in parents and nxt not in blocked:
+                parents[nxt] = cell
+                frontier.append(nxt)
+    to = parents.get(u.agent_cell, goal)
+    d_row, d_col = to[0] - u.agent_cell[0], to[1] - u.agent_cell[1]
+    return ((UP if d_row < 0 else DOWN) if d_row else (LEFT if d_col < 0 else RIGHT)), parents.get(u.agent_cell)
+
+
+def hidden_order_expert(env, memory=True, seed=0):
+    """The scripted reference policy, `policy(obs) -> action`, called once per step. It reads the visible balls and
+    the agent's cell, never `order`; with `memory` it keeps the ball found right at each position of the order and
+    tries only untried ones, without it picks a random ball on the grid."""
+    u, rng, state = env.unwrapped, np.random.default_rng(seed), {}
+
+    def policy(obs):
+        if u.steps == 0:  # a new episode: forget everything
+            state.update(right={}, wrong={k: set() for k in range(u.num_balls)}, pending=None, target=None)
+        if state["pending"] is not None:  # learn from the last step onto a ball
+            k, ball, rounds = state["pending"]
+            if u.rounds > rounds or u.progress == k + 1:
+                state["right"][k] = ball
+            else:
+                state["wrong"][k].add(ball)
+            state["pending"] = state["target"] = None
+        k, balls = u.progress, [b for b in range(u.num_balls) if u.visible[b]]
+        if state["target"] not in balls:
+            untried = [b for b in balls if b not in state["wrong"][k]] if memory else balls
+            state["target"] = state["right"].get(k) if memory and k in state["right"] else rng.choice(untried)
+        goal = u.ball_cells[state["target"]]
+        action, cell = step_towards(u, goal)
+        if cell == goal:  # this step lands on the target: see what it did at the next call
+            state["pending"] = (k, state["target"], u.rounds)
+        return action
+
+    return policy
 
 
 # -------------------- CarFollowing-v0 -------------------------------------------------------------

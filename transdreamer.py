@@ -1,51 +1,30 @@
 """TransDreamer: Dreamer with a Transformer State Space Model (TSSM) as its world model.
 
 Paper: "TransDreamer: Reinforcement Learning with Transformer World Models", Chang Chen, Yi-Fu Wu,
-Jaesik Yoon, Sungjin Ahn, 2022, arXiv:2202.09481. Behaviour learning follows DreamerV2 ("Mastering
-Atari with Discrete World Models", Hafner et al. 2021, arXiv:2010.02193). Reference code checked
-against: changchencc/TransDreamer (`model/modules_transformer.py`, `model/transdreamer.py`,
-`configs.py`, `config_files/configs_atari.py`). Docs, results and the measurements behind the
-defaults: docs/transdreamer.md.
+Jaesik Yoon, Sungjin Ahn, 2022, arXiv:2202.09481; behaviour learning is DreamerV2's
+(arXiv:2010.02193). Reference code: changchencc/TransDreamer (`model/modules_transformer.py`,
+`model/transdreamer.py`, `configs.py`). Docs, results and the reasons for each deviation:
+docs/transdreamer.md.
 
 Implementation details:
  1. Replay as in dreamer.py: rows (x_t, a_{t-1}, r_t, c_t, is_first_t); windows of T steps.
- 2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)): no recurrent state enters it, so all T
-    posteriors of a window are computed at once; z is `stoch` categoricals of `classes` classes, straight-through.
- 3. TSSM: token_t = ELU(Linear([z_t, a_t])); a causal pre-LN transformer (nanoGPT blocks, learned
-    positions) whose output at t is h_{t+1}; prior p(z_{t+1} | h_{t+1}) = MLP(h_{t+1}). Attention is
-    masked to steps <= t of the same episode; at an episode start h_t = 0, as the RSSM resets. All T
-    steps train in parallel.
+ 2. Myopic posterior q(z_t | x_t) = MLP(encoder(x_t)): a window's T posteriors in one pass.
+ 3. TSSM: token_t = ELU(Linear([z_t, a_t])), a causal pre-LN transformer; output at t: h_{t+1}.
  4. Heads on [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation (Bernoulli).
- 5. Loss: the TSSM negative ELBO, recon + eta_r reward + eta_c continuation NLL + kl_scale *
-    balanced KL(q(z_t | x_t) || p(z_t | h_t)), balance 0.8, averaged over the window; KL scale 0.1,
-    no free nats (the reference's).
- 6. After the world model's step, h and the keys and values of the window are recomputed without
-    gradient, so that history and imagined tokens come from the same weights (the reference re-runs
-    its transformer too).
- 7. Imagination (world model frozen): K start states (b, t) drawn from the batch with t <= T - 1 -
-    H; the real tokens before t (same episode) are the context. Each imagined step appends one token
-    [z, a] (prior sample, actor action) to a key-value cache and reads h from the output;
-    `cache=False` recomputes the whole sequence every step, as the reference does.
- 8. Behaviour as in dreamer.py: lambda-returns, discounts from the continuation head,
-    cumulative-discount weights, REINFORCE (discrete) or dynamics backprop (continuous), entropy
-    bonus, 1% unimix, slow critic; `--return-norm` and `--symlog-critic` as there.
- 9. Acting: the agent keeps the last T - 1 real tokens of the episode; h_t is the transformer's
-    output over them; z_t is sampled from the posterior; actions are sampled in training and the
-    mode is used in evaluation.
+ 5. Loss: recon + eta_r reward + eta_c continuation NLL + kl_scale * balanced KL(q(z_t|x_t) || p).
+ 6. After the world model's step the window's h, keys and values are recomputed without gradient.
+ 7. Imagination from K starts (b, t <= T - 1 - H), real history as context, one cached token a step.
+ 8. Behaviour learning as in dreamer.py: lambda-returns, REINFORCE, entropy bonus, slow critic.
+ 9. Acting keeps the episode's last T - 1 real tokens; sampled actions in training, else the mode.
 
-Deviations from the paper and the reference code:
- - `--reward-windows 0.5` and HiddenOrderBalls' `--view egocentric` (7x7 cells centred on the agent,
-   fixed orientation), as in dreamer.py.
+Deviations from the paper and the reference code (one line each; the reasons on the docs page):
+ - `--reward-windows 0.5` and HiddenOrderBalls' `--view egocentric`, as in dreamer.py.
  - dreamer.py's encoder (pixels in [0, 1], bias-free convs, LayerNorm) and decoder.
- - Small sizes (2 blocks of 128-d, 4 heads, 16 x 16 latents, windows 16 x 32) instead of 6 blocks of
-   600-d, 32 x 32 latents, 64x64 frames and 50 x 50 windows, for a 2-core CPU.
- - h is the last block's output (the reference concatenates every block's); learned positions
-   instead of sinusoidal ones; loss terms averaged over time (the reference sums them and divides by
-   15).
- - Every loss trains on every step, step 0 (h = 0) included (the reference: steps 1 .. T-1).
- - K random starts (b, t) each with its own history and t <= T - 1 - H, imagined 15 steps (the
-   reference: one random t shared by the batch, imagined to the window's end, 37-49 steps); a
-   key-value cache instead of recomputing the window at every imagined step.
+ - Small sizes: 2 blocks of 128-d, 16 x 16 latents, windows 16 x 32 (reference: 6 x 600-d, 32 x 32).
+ - h is the last block's output (reference: all blocks'); learned positions (reference: sinusoidal).
+ - Losses averaged over all T steps, step 0 included (reference: steps 1 .. T-1, summed / 15).
+ - K starts, each with its own history, 15 steps (reference: one shared start, to the window's end).
+ - A key-value cache in imagination (reference: the window recomputed at every imagined step).
  - As in dreamer.py: entropy bonus 3e-2 with unimix, DreamerV3's return indexing, AdamW's decay.
 """
 
@@ -75,25 +54,20 @@ def arg(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
-def flag(name):
-    """The command-line flag of an Args field: batch_size -> --batch-size."""
-    return "--" + name.rstrip("_").replace("_", "-")
-
-
 @dataclass
 class Args:
-    env_id: str = arg("HiddenOrderBalls-v0", "any id envs.make_env knows (MuJoCo, classic control, the project's)")
+    env_id: str = arg("HiddenOrderBalls-v0", "an id envs.make_env knows (the project's, MuJoCo...)")
     num_balls: int = arg(2, "HiddenOrderBalls-v0 only: balls in the hidden order")
-    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 around the agent) | full")
+    view: str = arg("egocentric", "HiddenOrderBalls-v0 only: egocentric (7x7 cells) | full")
     seed: int = arg(0, "seeds random, numpy, torch, the env and its action space")
     device: str = arg("auto", "auto | cpu | cuda")
     total_steps: int = arg(40_000, "environment steps")
-    prefill: int = arg(5_000, "random-policy replay rows before training (env steps + a reset row per episode)")
+    prefill: int = arg(5_000, "replay rows of random actions before training (steps and resets)")
     pretrain: int = arg(100, "updates on the prefill data before the agent acts")
     train_every: int = arg(5, "environment steps per update")
     batch_size: int = arg(16, "sequences per update (B)")
     seq_len: int = arg(32, "steps per sequence (T)")
-    reward_windows: float = arg(0.5, "share of each batch's windows drawn to hold a nonzero reward (paper: 0)")
+    reward_windows: float = arg(0.5, "share of windows that hold a nonzero reward (paper: 0)")
     deter: int = arg(128, "transformer width (the deterministic state h)")
     n_layer: int = arg(2, "transformer blocks")
     n_head: int = arg(4, "attention heads")
@@ -110,11 +84,8 @@ class Args:
     horizon: int = arg(15, "imagination horizon H")
     gamma: float = arg(0.99, "discount")
     lambda_: float = arg(0.95, "lambda of the lambda-returns")
-    actor_entropy: float = arg(3e-2, "entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC; see the deviations)")
-    actor_unimix: float = arg(0.01, "DreamerV3: discrete policies mix this share of uniform into their probabilities")
-    return_norm: bool = arg(False,
-                            "DreamerV3: divide the actor's returns by max(1, EMA of their 5-95% percentile range)")
-    symlog_critic: bool = arg(False, "DreamerV3-like: the critic regresses symlog(R_t); its values are symexp(output)")
+    actor_entropy: float = arg(3e-2, "entropy bonus eta (the reference: 1e-3 Atari, 1e-4 DMC)")
+    actor_unimix: float = arg(0.01, "DreamerV3: share of uniform mixed into discrete policies")
     target_every: int = arg(100, "updates between slow-critic copies")
     model_lr: float = arg(1e-3, "world-model learning rate")
     actor_lr: float = arg(2e-4, "actor learning rate")
@@ -124,80 +95,10 @@ class Args:
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model, no training; unset "
+                                 "settings are the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/transdreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
-
-
-POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
-            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
-            "log_every", "checkpoint_every", "n_layer", "n_head", "imag_starts"]
-NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]
-CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}
-
-
-def validate(args):
-    """Raise ValueError naming the flag for any nonsensical value."""
-    for name in POSITIVE:
-        if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
-    for name in ["model_lr", "actor_lr", "critic_lr"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    for name in ["kl_balance", "gamma", "lambda_", "reward_windows"]:
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
-    for name in NON_NEGATIVE:
-        if getattr(args, name) < 0:
-            raise ValueError(f"{flag(name)} must be non-negative, got {getattr(args, name)}")
-    if not 0 <= args.actor_unimix < 1:
-        raise ValueError(f"--actor-unimix must be in [0, 1), got {args.actor_unimix}")
-    if args.prefill < args.seq_len:
-        raise ValueError(f"--prefill must be at least --seq-len ({args.seq_len}), got {args.prefill}")
-    for name, allowed in CHOICES.items():
-        if getattr(args, name) not in allowed:
-            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
-                             f"got {getattr(args, name)!r}")
-    if args.horizon > args.seq_len - 1:  # the TSSM's own constraints
-        raise ValueError(f"--horizon ({args.horizon}) must be below --seq-len ({args.seq_len}): "
-                         f"imagined steps use the positions the transformer was trained on")
-    if args.deter % args.n_head:
-        raise ValueError(f"--deter ({args.deter}) must be divisible by --n-head ({args.n_head})")
-    if args.env_id not in gym.registry:
-        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}; try HiddenOrderBalls-v0, "
-                         f"InvertedPendulum-v5 or Pendulum-v1")
-    if args.env_id == "HiddenOrderBalls-v0" and not 1 <= args.num_balls <= len(envs.BALL_COLOURS):
-        raise ValueError(f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
-    if args.eval_only and not args.resume:
-        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
-    if args.resume and not os.path.isfile(args.resume):
-        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
-
-
-RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes", "log_every",
-             "checkpoint_every", "eval_only")  # settings a resumed run may change
-
-
-def check_resume(args):
-    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
-    try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
-    now, free = dataclasses.asdict(args), RESUMABLE
-    if args.eval_only:  # every setting left at its default is the checkpoint's: `--resume X --eval-only` suffices
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
-        vars(args).update(now)
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
 
 
 # ------------------------------------------------- networks ---------------------------------------
@@ -219,12 +120,13 @@ class Encoder(nn.Module):
             c, h, w = obs_shape
             self.pad = ((-h) % 8, (-w) % 8)  # three stride-2 convs need sides divisible by 8
             self.out_dim = 4 * depth * ((h + self.pad[0]) // 8) * ((w + self.pad[1]) // 8)
-            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the final LayerNorm
-            # scales up what the few sprite pixels change instead of a constant that would swamp them.
+            # Bias-free convs on [0, 1] pixels: an empty (black) frame encodes to exactly 0, so the
+            # LayerNorm scales up what the few sprite pixels change, not a constant.
             self.net = nn.Sequential(
                 nn.Conv2d(c, depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, d, H/2, W/2)
                 nn.Conv2d(depth, 2 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 2d, H/4, W/4)
-                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(), nn.Flatten(),  # (B, 4d*H/8*W/8)
+                nn.Conv2d(2 * depth, 4 * depth, 4, 2, 1, bias=False), nn.ELU(),  # (B, 4d, H/8, W/8)
+                nn.Flatten(),
                 nn.LayerNorm(self.out_dim))
         else:
             self.net = nn.Sequential(mlp(obs_shape[0], hidden, hidden), nn.ELU())
@@ -237,9 +139,9 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid, one transposed conv up, one conv (in
-    [0, 1] units); vectors: an MLP. (Placing a small object from a code is hard for a deep stack of transposed
-    convolutions; the linear layer puts features on the grid directly.)"""
+    """features -> mean of x. Images: a linear layer onto a half-resolution grid (it places small
+    sprites sooner than a deep stack of deconvolutions), one transposed conv up, one conv, in [0, 1]
+    units; vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -288,16 +190,16 @@ class TSSM(nn.Module):
     """Transformer state-space model: myopic posterior q(z_t | x_t), prior p(z_{t+1} | h_{t+1}) with
     h_{t+1} = Transformer(token_0 .. token_t), token_t = ELU(Linear([z_t, a_t]))."""
 
-    def __init__(self, embed_dim, act_dim, a):
+    def __init__(self, embed_dim, act_dim, args):
         super().__init__()
-        self.stoch, self.classes, self.deter = a.stoch, a.classes, a.deter
-        self.z_dim = a.stoch * a.classes
-        self.token = nn.Sequential(nn.Linear(self.z_dim + act_dim, a.deter), nn.ELU())
-        self.pos = nn.Parameter(torch.zeros(a.seq_len, a.deter))  # positions within the window
-        self.blocks = nn.ModuleList([Block(a.deter, a.n_head) for _ in range(a.n_layer)])
-        self.ln_f = nn.LayerNorm(a.deter)
-        self.prior_net = mlp(a.deter, a.hidden, self.z_dim, layers=1)
-        self.post_net = mlp(embed_dim, a.hidden, self.z_dim, layers=1)  # sees x_t only
+        self.stoch, self.classes, self.deter = args.stoch, args.classes, args.deter
+        self.z_dim = args.stoch * args.classes
+        self.token = nn.Sequential(nn.Linear(self.z_dim + act_dim, args.deter), nn.ELU())
+        self.pos = nn.Parameter(torch.zeros(args.seq_len, args.deter))  # positions in the window
+        self.blocks = nn.ModuleList([Block(args.deter, args.n_head) for _ in range(args.n_layer)])
+        self.ln_f = nn.LayerNorm(args.deter)
+        self.prior_net = mlp(args.deter, args.hidden, self.z_dim, layers=1)
+        self.post_net = mlp(embed_dim, args.hidden, self.z_dim, layers=1)  # sees x_t only
 
     def sample(self, logits, mode=False):
         logits = logits.reshape(*logits.shape[:-1], self.stoch, self.classes)
@@ -321,17 +223,17 @@ class TSSM(nn.Module):
         return {**states, "z": z, "post": post, "prior": self.prior_net(states["h"])}
 
     def context(self, z, prev_action, is_first):
-        """h (B, T, d) of a window of latents z (B, T, z_dim) and the keys and values of its tokens."""
+        """h (B, T, d) of a window of latents z (B, T, z_dim), and its tokens' keys and values."""
         B, T = z.shape[:2]
-        tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t] for t < T - 1
+        tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t], t < T - 1
         pos = torch.arange(T - 1, device=z.device).expand(B, -1)
         out, kv = self.transformer(tokens, pos, episode_mask(is_first[:, :-1]))  # out[t] = h_{t+1}
-        h = torch.cat([torch.zeros_like(out[:, :1]), out], 1) * (1 - is_first[..., None])  # h_0 = 0; resets
+        h = torch.cat([torch.zeros_like(out[:, :1]), out], 1) * (1 - is_first[..., None])  # h_0 = 0
         return {"h": h, "kv": kv}
 
 
 def episode_mask(is_first):
-    """(B, 1, L, L) attention mask of a window: step s sees step s' iff s' <= s and both are in one episode."""
+    """(B, 1, L, L) attention mask of a window: step s sees s' iff s' <= s, both in one episode."""
     episode = is_first.cumsum(1)  # episode index of each step inside the window
     L = is_first.shape[1]
     causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()
@@ -348,7 +250,7 @@ class Actor(nn.Module):
 
     def dist(self, feat):
         out = self.net(feat)
-        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A of the probability
+        if self.discrete:  # DreamerV3's unimix: every action keeps at least unimix / A
             probs = (1 - self.unimix) * torch.softmax(out, -1) + self.unimix / out.shape[-1]
             return td.OneHotCategorical(probs=probs)
         mean, std = out.chunk(2, -1)
@@ -363,23 +265,23 @@ class Actor(nn.Module):
 
 
 class WorldModel(nn.Module):
-    def __init__(self, obs_shape, act_dim, a):
+    def __init__(self, obs_shape, act_dim, args):
         super().__init__()
-        self.encoder = Encoder(obs_shape, a.cnn_depth, a.hidden)
-        self.tssm = TSSM(self.encoder.out_dim, act_dim, a)
-        self.feat_dim = a.deter + self.tssm.z_dim
-        self.decoder = Decoder(self.feat_dim, obs_shape, a.cnn_depth, a.hidden)
-        self.reward = mlp(self.feat_dim, a.hidden, 1)
-        self.cont = mlp(self.feat_dim, a.hidden, 1)  # logits of the continuation flag
+        self.encoder = Encoder(obs_shape, args.cnn_depth, args.hidden)
+        self.tssm = TSSM(self.encoder.out_dim, act_dim, args)
+        self.feat_dim = args.deter + self.tssm.z_dim
+        self.decoder = Decoder(self.feat_dim, obs_shape, args.cnn_depth, args.hidden)
+        self.reward = mlp(self.feat_dim, args.hidden, 1)
+        self.cont = mlp(self.feat_dim, args.hidden, 1)  # logits of the continuation flag
 
 
 # ------------------------------------------------- the maths --------------------------------------
 def straight_through_sample(logits):
-    """One-hot sample of Categorical(logits) whose gradient is that of the probabilities: z + p - sg(p)."""
+    """One-hot sample of Categorical(logits) with the probabilities' gradient: z + p - sg(p)."""
     probs = torch.softmax(logits, -1)
-    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse-CDF sampling (multinomial is slow on CPU)
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # inverse CDF: multinomial is slow
     index = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
-    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: exactly one-hot
+    return F.one_hot(index, probs.shape[-1]).float() + (probs - probs.detach())  # forward value: one-hot
 
 
 def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
@@ -400,16 +302,6 @@ def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
     return loss, lhs.detach()
 
 
-def symlog(x):
-    """sign(x) ln(1 + |x|) (DreamerV3): squashes large targets, keeps small ones nearly as they are."""
-    return torch.sign(x) * torch.log1p(x.abs())
-
-
-def symexp(x):
-    """The inverse of symlog: sign(x) (exp(|x|) - 1)."""
-    return torch.sign(x) * torch.expm1(x.abs())
-
-
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
     R_{t+1}), R_H = v_H.
@@ -421,7 +313,8 @@ def lambda_return(rewards, values, discounts, lambda_):
     .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
     discounted return bootstrapped with v_H.
     """
-    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values need H + 1 steps"
+    assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
+    # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
     for t in reversed(range(rewards.shape[0])):
         R = rewards[t] + discounts[t] * ((1 - lambda_) * values[t + 1] + lambda_ * R)
@@ -431,7 +324,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
 @contextmanager
 def frozen(module):
-    """No parameter of `module` receives a gradient inside the block (gradients still flow through it)."""
+    """No parameter of `module` gets a gradient inside the block (gradients flow through it)."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -452,13 +345,12 @@ class TransDreamer(nn.Module):
         self.wm = WorldModel(obs_shape, act_dim, args)
         self.actor = Actor(self.wm.feat_dim, act_dim, args.hidden, discrete, args.actor_unimix)
         self.critic = mlp(self.wm.feat_dim, args.hidden, 1)
-        self.register_buffer("return_scale", torch.zeros(()))  # EMA of the returns' 5-95% range (in checkpoints)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
-        self.opts = {"model": adam(self.wm, args.model_lr), "actor": adam(self.actor, args.actor_lr),
-                     "critic": adam(self.critic, args.critic_lr)}
+        opts = [("model", self.wm, args.model_lr), ("actor", self.actor, args.actor_lr),
+                ("critic", self.critic, args.critic_lr)]
+        self.opts = {name: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
+                     for name, module, lr in opts}
         self.updates = 0
-
     def _step(self, name, loss, module):
         self.opts[name].zero_grad(set_to_none=True)
         loss.backward()
@@ -466,21 +358,23 @@ class TransDreamer(nn.Module):
         self.opts[name].step()
 
     def world_model_loss(self, batch):
-        """TSSM negative ELBO of a (B, T) window, all steps in parallel. Returns (loss, metrics, states)."""
-        a, wm = self.args, self.wm
+        """TSSM negative ELBO of a (B, T) window, all steps at once. Returns (loss, metrics, states)."""
+        args, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
         embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
         states = wm.tssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
         target = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs
-        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()  # -log N(x; mean, 1) + const
+        # -log N(x; mean, 1) + const, summed over the pixels, averaged over the window
+        recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
-        kl, kl_value = kl_loss(states["post"], states["prior"], a.kl_balance, a.kl_free, a.classes)
-        loss = recon + a.eta_reward * reward + a.eta_cont * cont + a.kl_scale * kl
-        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(), "reward_loss": reward.item(),
-                   "cont_loss": cont.item(), "kl": kl_value.item()}
+        kl, kl_value = kl_loss(states["post"], states["prior"], args.kl_balance, args.kl_free,
+                               args.classes)
+        loss = recon + args.eta_reward * reward + args.eta_cont * cont + args.kl_scale * kl
+        metrics = {"model_loss": loss.item(), "recon_loss": recon.item(),
+                   "reward_loss": reward.item(), "cont_loss": cont.item(), "kl": kl_value.item()}
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
@@ -509,8 +403,8 @@ class TransDreamer(nn.Module):
         K, C = start["z_hist"].shape[:2]
         dev = start["z"].device
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
-        same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) same episode as the start
-        key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # the real history
+        same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
+        key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # real history
         layers = start["kv"]  # the context's keys and values
         if not cache:
             context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d)
@@ -519,9 +413,9 @@ class TransDreamer(nn.Module):
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for i in range(H):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
-            action = dist.sample() if self.discrete else dist.rsample()  # rsample: dynamics backprop
+            action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
             logp = dist.log_prob(action)
-            tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at position t + i
+            tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at t + i
             new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C),  # imagined queries' keys:
                                   torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril().expand(K, 1, -1, -1)],
                                  3)  # the history, then the imagined tokens causally
@@ -537,50 +431,37 @@ class TransDreamer(nn.Module):
             feats.append(torch.cat([h, z], -1))
             actions.append(action)
             logps.append(logp)
-            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one-sample estimate
+            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one sample
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, start):
-        """Actor and critic losses from imagined trajectories; world-model parameters get no gradient."""
-        a = self.args
+        """Actor and critic losses (DreamerV2 eq. 5, 6) on trajectories imagined from the N states of
+        `start`; the world model's parameters get no gradient. Returns (actor loss, critic loss, metrics)."""
+        args = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(start)
-            reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, K)
-            discount = a.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t: (H, K)
-            value = self.value(self.target_critic, feats)  # v(s_0 .. s_H): (H+1, K)
-            returns = lambda_return(reward, value, discount, a.lambda_)  # (H, K)
+            reward = self.wm.reward(feats[1:]).squeeze(-1)  # r_t for s_t -> s_{t+1}: (H, N)
+            discount = args.gamma * torch.sigmoid(self.wm.cont(feats[1:])).squeeze(-1)  # d_t (H, N)
+            value = self.target_critic(feats).squeeze(-1)  # slow critic's v(s_0 .. s_H): (H+1, N)
+            returns = lambda_return(reward, value, discount, args.lambda_)  # (H, N)
+            # weight_t = c_start * d_0 * ... * d_{t-1}: gamma^t times the chance that s_t is reached
             weight = torch.cumprod(torch.cat([start["cont"][None], discount[:-1]]), 0).detach()
-            scale = self.normalise_returns(returns.detach()) if a.return_norm else 1.0
             if self.discrete:  # REINFORCE with the target critic as baseline
-                objective = logp * ((returns - value[:-1]) / scale).detach()
-            else:  # dynamics backpropagation through the transformer
-                objective = returns / scale
-            actor_loss = -(weight * (objective + a.actor_entropy * ent)).mean()
-        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # in symlog space with --symlog-critic
-        target = symlog(returns.detach()) if a.symlog_critic else returns.detach()
-        critic_loss = (weight * 0.5 * (value_pred - target).pow(2)).mean()
+                objective = logp * (returns - value[:-1]).detach()
+            else:  # dynamics backprop: the gradient of R_t flows through the model into the actions
+                objective = returns
+            actor_loss = -(weight * (objective + args.actor_entropy * ent)).mean()
+        value_pred = self.critic(feats[:-1].detach()).squeeze(-1)  # v(s_0 .. s_{H-1}): (H, N)
+        critic_loss = (weight * 0.5 * (value_pred - returns.detach()).pow(2)).mean()
         metrics = {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
                    "actor_entropy": ent.mean().item(), "imag_return": returns[0].mean().item()}
         return actor_loss, critic_loss, metrics
 
-    def value(self, critic, feat):
-        """v(s) from the critic's output: symexp of it with --symlog-critic (a rare return of 300 among returns near 1
-        then costs the regression ln(301) ~ 5.7, not 300), the output itself otherwise."""
-        out = critic(feat).squeeze(-1)
-        return symexp(out) if self.args.symlog_critic else out
-
-    def normalise_returns(self, returns):
-        """DreamerV3's return scale S = EMA_0.99(Per(R, 95) - Per(R, 5)); returns max(1, S). Dividing the actor's
-        returns by it keeps the entropy bonus comparable across reward scales, and small returns are not blown up."""
-        low, high = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95], device=returns.device))
-        self.return_scale.mul_(0.99).add_(0.01 * (high - low))
-        return self.return_scale.clamp(min=1.0)
-
     def update(self, batch, rng):
-        """One training step: world model on the batch, then actor and critic from K imagined starts."""
+        """One training step: the world model on the batch, then actor and critic from K starts."""
         loss, metrics, states = self.world_model_loss(batch)
         self._step("model", loss, self.wm)
-        with torch.no_grad():  # the context as the updated transformer sees it (the reference re-runs it too)
+        with torch.no_grad():  # the context as the updated transformer sees it (as the reference)
             states.update(self.wm.tssm.context(states["z"], batch["prev_action"], batch["is_first"]))
         actor_loss, critic_loss, behaviour = self.behaviour_loss(self.start_states(states, batch, rng))
         self._step("actor", actor_loss, self.actor)
@@ -606,14 +487,14 @@ class TransDreamer(nn.Module):
         """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t (1, A)
         and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
         tssm = self.wm.tssm
-        z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training (also in evaluation)
+        z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training
         h = self.history_state(history)
         feat = torch.cat([h, z], -1)
         action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
         return action, torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)[:, -(self.args.seq_len - 1):]
 
     def history_state(self, history):
-        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; zeros for n = 0."""
+        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; 0 for n = 0."""
         n = history.shape[1]
         if n == 0:
             return torch.zeros(1, self.args.deter, device=history.device)
@@ -630,7 +511,8 @@ class Replay:
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
                      "prev_action": np.zeros((capacity, act_dim), np.float32),
-                     "reward": np.zeros(capacity, np.float32), "cont": np.zeros(capacity, np.float32),
+                     "reward": np.zeros(capacity, np.float32),
+                     "cont": np.zeros(capacity, np.float32),
                      "is_first": np.zeros(capacity, np.float32)}
         self.size = 0
 
@@ -642,13 +524,13 @@ class Replay:
         self.size += 1
 
     def sample(self, batch_size, seq_len, rng, device, reward_share=0.0):
-        """B windows of T rows; with reward_share > 0 that share of them holds a row with a nonzero reward at a
-        uniformly random position (a deviation for sparse rewards: the uniform draw rarely holds one)."""
+        """B windows of T rows; a share `reward_share` of them holds a nonzero reward at a
+        random position (a deviation for sparse rewards: a uniform draw rarely holds one)."""
         starts = rng.integers(0, self.size - seq_len + 1, batch_size)
         paying = np.flatnonzero(self.data["reward"][:self.size])
         n = int(round(reward_share * batch_size)) if len(paying) else 0
         if n:
-            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # the paying row lands anywhere in the window
+            rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)  # anywhere in the window
             starts[:n] = np.clip(rows, 0, self.size - seq_len)
         idx = starts[:, None] + np.arange(seq_len)  # (B, T)
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
@@ -683,12 +565,14 @@ def as_obs(obs):
 
 
 def env_kwargs(args):
-    return {"num_balls": args.num_balls, "view": args.view} if args.env_id == "HiddenOrderBalls-v0" else {}
+    balls = args.env_id == "HiddenOrderBalls-v0"
+    return {"num_balls": args.num_balls, "view": args.view} if balls else {}
 
 
 def evaluate(agent, env, episodes, device, seed):
     """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
-    one). Seeded on its own and torch's generator restored after, so evaluating never changes training."""
+    one). Seeded on its own, torch's generator restored after: evaluating never changes training."""
+    # a generator of its own: evaluating never moves the training draws
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         returns, successes = [], []
@@ -696,7 +580,8 @@ def evaluate(agent, env, episodes, device, seed):
             obs, info = env.reset(seed=seed + i)
             state, total, done = agent.initial_state(device), 0.0, False
             while not done:
-                action, state = agent.act(torch.as_tensor(as_obs(obs), device=device)[None], state, explore=False)
+                x = torch.as_tensor(as_obs(obs), device=device)[None]
+                action, state = agent.act(x, state, explore=False)
                 obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
                 total, done = total + r, terminated or truncated
             returns.append(total)
@@ -706,15 +591,14 @@ def evaluate(agent, env, episodes, device, seed):
 
 @torch.no_grad()
 def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """Run one evaluation episode (mode actions, or the env actions in `plan`, so that two models can be shown the
-    same episode); encode the first `context` frames (posterior), then predict the rest open loop (prior modes fed
-    back as tokens, the episode's real actions). Returns real and predicted observations."""
+    """One evaluation episode (mode actions, or `plan`): encode the first `context` frames, then
+    predict the rest open loop (prior modes fed back, the real actions). Returns real and predicted frames."""
     obs = as_obs(env.reset(seed=seed)[0])
     frames, actions, state = [obs], [], agent.initial_state(device)
     for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
         if plan is None:
             action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        else:
+        else:  # the env actions of `plan`: two models can be shown the same episode
             action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
         obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
         obs = as_obs(obs)
@@ -740,15 +624,17 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
 
 
 # ------------------------------------------------- logging and checkpoints ------------------------
-CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return", "eval_success",
-              "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl", "actor_loss", "critic_loss",
+CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
+              "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",
+              "actor_loss", "critic_loss",
               "actor_entropy", "imag_return"]
 
 
 def save_checkpoint(path, agent, replay, counters, rng):
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
     state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
              "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
-             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}}
+             "rng": rngs}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
@@ -776,6 +662,7 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    # the env (seeded with its action space) and a separate env for evaluation episodes
     env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
     eval_env = envs.make_env(args.env_id, **env_kwargs(args))
     space = env.action_space
@@ -783,23 +670,26 @@ def main(args):
     act_dim = space.n if discrete else int(np.prod(space.shape))
     obs_shape = env.observation_space.shape
     agent = TransDreamer(obs_shape, act_dim, discrete, args).to(device)
-    replay = Replay(2 * args.total_steps + 2, obs_shape, as_obs(env.observation_space.sample()).dtype, act_dim)
+    obs_dtype = as_obs(env.observation_space.sample()).dtype
+    replay = Replay(2 * args.total_steps + 2, obs_shape, obs_dtype, act_dim)
 
     run_dir = args.run_dir or f"runs/transdreamer__{args.env_id}__{args.seed}__{int(time.time())}"
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
-    if args.eval_only:  # the checkpoint's weights (full or weights-only): --eval-episodes episodes, no training
+    if args.eval_only:  # the checkpoint's weights (full or weights-only), no training
         state = torch.load(args.resume, map_location=device, weights_only=True)
         agent.load_state_dict(state["agent"])
         step = state.get("counters", {}).get("step", 0)
         ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
-        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes, run_dir=run_dir)
+        out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes,
+                   run_dir=run_dir)
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
             json.dump(out, f, indent=2)
-        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} evaluation episodes"
+        print(f"{args.resume} ({step} steps): return {ret:.2f} over {args.eval_episodes} episodes"
               + ("" if np.isnan(success) else f", success {success:.2f}"), flush=True)
         return out
+    # training: from scratch, or from a checkpoint's counters, replay and random states
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
@@ -807,7 +697,7 @@ def main(args):
 
     writer = SummaryWriter(run_dir)
     csv_path = os.path.join(run_dir, "metrics.csv")
-    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends its rows
+    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends
     log = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:
         log.writeheader()
@@ -818,8 +708,10 @@ def main(args):
     start, wall0, step0 = time.time(), counters["wall"], counters["step"]
     ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
     final = {}
+    # The loop: act, store the step, learn every `train_every` steps, evaluate, log, checkpoint.
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
+        # act: sampled actions, random ones while the replay fills
         action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
         if replay.size < args.prefill:  # random prefill (the state holds the executed action)
             action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
@@ -835,22 +727,28 @@ def main(args):
             replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
             state, ep_return = agent.initial_state(device), 0.0
 
+        # learn: the first update also runs the `pretrain` updates on the prefill data
         if replay.size >= args.prefill and step % args.train_every == 0:
             for _ in range(args.pretrain if agent.updates == 0 else 1):
-                batch = replay.sample(args.batch_size, args.seq_len, rng, device, args.reward_windows)
+                batch = replay.sample(args.batch_size, args.seq_len, rng, device,
+                                      args.reward_windows)
                 metrics = agent.update(batch, rng)
         wall = wall0 + time.time() - start
+        # evaluate with the mode action, on the eval env and its own seeds
         if step % args.eval_every == 0 or step == args.total_steps:
-            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device, 10_000 + step)
+            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device,
+                                                 10_000 + step)
             pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
             writer.add_scalar("charts/eval_return", eval_return, step)
             writer.add_scalar("charts/eval_success", eval_success, step)
             final = dict(pending_eval, step=step, wall_min=wall / 60)
+        # log: a CSV row, TensorBoard scalars and one printed line
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - step0) / max(time.time() - start, 1e-9)
             row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
                    "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
-                   "train_return": np.mean(recent_returns) if recent_returns else "", **pending_eval,
+                   "train_return": np.mean(recent_returns) if recent_returns else "",
+                   **pending_eval,
                    **{k: round(v, 5) for k, v in metrics.items()}}
             log.writerow(row)
             csv_file.flush()
@@ -859,10 +757,12 @@ def main(args):
             writer.add_scalar("charts/SPS", sps, step)
             mean_return = np.mean(recent_returns) if recent_returns else float("nan")
             parts = [f"step {step}", f"updates {agent.updates}", f"return {mean_return:.2f}"]
-            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]  # no success: not shown
+            # a NaN success (an env without one) is not shown
+            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]
             parts += [f"model {metrics['model_loss']:.2f}"] if metrics else []
             print(" | ".join(parts + [f"{sps:.0f} steps/s"]), flush=True)
             recent_returns, pending_eval = [], {}
+        # checkpoint: weights, optimisers, replay and random states, written atomically
         if step % args.checkpoint_every == 0 or step == args.total_steps:
             counters.update(step=step, updates=agent.updates, wall=wall)
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), agent, replay, counters, rng)
@@ -871,22 +771,96 @@ def main(args):
     return dict(final, updates=agent.updates, run_dir=run_dir, **metrics)
 
 
+# ------------------------------------------------- command line -----------------------------------
+# The flags of Args, their checks and the resume rules; the algorithm is all above.
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
+POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
+            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
+            "log_every", "checkpoint_every", "n_layer", "n_head", "imag_starts"]
+NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]
+CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}
+
+
+RULES = [(POSITIVE, lambda v: v >= 1, "at least 1"),
+         (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),
+         (("kl_balance", "gamma", "lambda_", "reward_windows"), lambda v: 0 <= v <= 1, "in [0, 1]"),
+         (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
+         (("actor_unimix",), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
+
+
+def require(ok, message):
+    """Raise ValueError(message) unless ok."""
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for names, ok, rule in RULES:
+        for name in names:
+            require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
+    for name, allowed in CHOICES.items():
+        require(getattr(args, name) in allowed,
+                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
+    require(args.horizon < args.seq_len, f"--horizon ({args.horizon}) must be below --seq-len "
+            f"({args.seq_len}): imagined steps use the positions the transformer was trained on")
+    require(args.deter % args.n_head == 0, f"--deter ({args.deter}) must divide by --n-head ({args.n_head})")
+    require(args.env_id in gym.registry, f"--env-id: unknown id {args.env_id!r}; try HiddenOrderBalls-v0, "
+            f"InvertedPendulum-v5 or Pendulum-v1")
+    require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),
+            f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes",
+             "log_every", "checkpoint_every", "eval_only")  # settings a resumed run may change
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    now, free = dataclasses.asdict(args), RESUMABLE
+    if args.eval_only:  # every setting left at its default is the checkpoint's
+        default = dataclasses.asdict(Args())
+        now.update({k: v for k, v in saved.items()
+                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        vars(args).update(now)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in free and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
+
+
 def parse_args(argv=None):
+    script = os.path.basename(__file__)
     parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
-                                     epilog="example: python transdreamer.py --num-balls 3 --train-every 10\n"
-                                            "docs: docs/transdreamer.md",
+                                     epilog=f"example: python {script} --env-id CartPole-v1 --total-steps 4000\n"
+                                            f"docs: docs/{script[:-3]}.md",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                                action=argparse.BooleanOptionalAction)
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
+                                help=help_, action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
             help_ += "" if field.default == "" else f" (default: {field.default})"
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
-                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
-                                kind.__name__.upper())
+            metavar = None if field.name in CHOICES else kind.__name__.upper()
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

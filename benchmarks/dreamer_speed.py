@@ -56,7 +56,7 @@ def main():
     h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
 
     def behaviour():
-        actor_loss, critic_loss, _ = agent.behaviour_loss(h, z, batch["cont"].flatten())
+        actor_loss, critic_loss, _ = agent.behaviour_loss({"h": h, "z": z, "cont": batch["cont"].flatten()})
         agent._step("actor", actor_loss, agent.actor)
         agent._step("critic", critic_loss, agent.critic)
 

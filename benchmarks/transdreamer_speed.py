@@ -73,7 +73,7 @@ def main():
             _, _, states = agent.world_model_loss(batch)
             if module is dreamer:
                 h, z = states["h"].flatten(0, 1), states["z"].flatten(0, 1)
-                imag = {"RSSM, 512 starts": timed(lambda: agent.imagine(h, z), flags.repeats)}
+                imag = {"RSSM, 512 starts": timed(lambda: agent.imagine({"h": h, "z": z}), flags.repeats)}
             else:
                 start = agent.start_states(states, batch, rng)
                 imag = {"cached, 256 starts": timed(lambda: agent.imagine(start, cache=True), flags.repeats),

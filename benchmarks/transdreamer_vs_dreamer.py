@@ -79,6 +79,31 @@ def run(algo, task, extra):
     print(result)
 
 
+def load_agent(algo, path):
+    """A trained agent (eval mode) from a checkpoint of `dreamer.py` or `transdreamer.py`.
+    Returns (module, agent, env, checkpoint state)."""
+    import dataclasses
+
+    import torch
+
+    import dreamer
+    import envs
+    import transdreamer
+
+    module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
+    cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    fields = {f.name for f in dataclasses.fields(module.Args)}  # older checkpoints may hold retired flags
+    saved = {k: v for k, v in state["args"].items() if k in fields}
+    args = module.Args(**{"view": "full", **saved})  # checkpoints without a view predate it: full grid
+    env = envs.make_env(args.env_id, **module.env_kwargs(args))
+    space = env.action_space
+    discrete = hasattr(space, "n")
+    agent = cls(env.observation_space.shape, space.n if discrete else space.shape[0], discrete, args)
+    agent.load_state_dict(state["agent"])
+    return module, agent.eval(), env, state
+
+
 def open_loop_figure(algo, checkpoint, path, context=5, seed=20_000):
     """Real frames over the model's open-loop prediction of one mode-action episode: `context` frames observed
     (posterior), the rest imagined from the real actions (prior only)."""
@@ -86,7 +111,6 @@ def open_loop_figure(algo, checkpoint, path, context=5, seed=20_000):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from hidden_order_world_model_diagnostics import load_agent
 
     module, agent, env, _ = load_agent(algo, checkpoint)
     real, pred = module.open_loop_prediction(agent, env, "cpu", seed, context=context)
@@ -137,10 +161,8 @@ COMMITTED_REFERENCES = os.path.join(ROOT, "docs", "envs", "hidden_order_referenc
 
 def references(task, episodes=500):
     """{name: (mean return, success)} of the policies an agent is compared with: random actions, and on
-    HiddenOrderBalls the scripted experts without and with memory (hidden_order_expert.py). HiddenOrderBalls
+    HiddenOrderBalls the scripted experts without and with memory (envs.hidden_order_expert). HiddenOrderBalls
     values come from docs/envs/hidden_order_references.csv when `references` has written it."""
-    from hidden_order_expert import hidden_order_expert
-
     import envs
 
     flags = dict(zip(TASKS[task][::2], TASKS[task][1::2]))
@@ -154,7 +176,7 @@ def references(task, episodes=500):
     out = {"random policy": policy_returns(env, lambda obs: env.action_space.sample(), episodes)}
     if kwargs:
         for name, memory in (("expert without memory", False), ("expert with memory", True)):
-            out[name] = policy_returns(env, hidden_order_expert(env, memory=memory), episodes)
+            out[name] = policy_returns(env, envs.hidden_order_expert(env, memory=memory), episodes)
     return out
 
 
@@ -307,7 +329,6 @@ def scripted_plan(env, seed, steps=40):
 
 def frames(task, seed=0, files=None):
     import numpy as np
-    from hidden_order_world_model_diagnostics import load_agent
 
     files = files or [f"runs/bench_{algo}_{task}_seed{seed}/checkpoint.pt" for algo in ("dreamer", "transdreamer")]
     for path in files:

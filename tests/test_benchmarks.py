@@ -48,11 +48,3 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
     assert "cached" in done.stdout and "recompute" in done.stdout  # both planners timed
     assert {"car_following.png", "car_following.csv"} <= set(os.listdir(tmp_path / "runs" / "docs" / "splt"))
     assert not os.path.exists(tmp_path / "docs")  # without --update-docs nothing is written to docs/
-
-
-def test_world_model_fit_refuses_run_flags_without_a_run():
-    tool = os.path.join(ROOT, "benchmarks", "hidden_order_world_model_fit.py")
-    for argv, message in ((["--from-run"], "need --replay"),
-                          (["--replay", "x.pt", "--grow", "--from-run"], "give one of them")):
-        done = subprocess.run([sys.executable, tool, "dreamer", *argv], capture_output=True, text=True, timeout=60)
-        assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr

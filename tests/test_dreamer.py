@@ -188,55 +188,20 @@ def test_world_model_overfits_a_fixed_batch():
     assert recon[-1] < mean_frame / 2  # and the sprites are reconstructed, not only the background
 
 
-def test_return_scale_is_an_ema_of_the_percentile_range_floored_at_one():
-    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY))
-    returns = torch.arange(101.0).reshape(1, 101)  # Per(R, 5) = 5 and Per(R, 95) = 95 exactly: range 90
-    assert agent.normalise_returns(returns).item() == pytest.approx(1.0)  # S = 0.01 * 90 = 0.9, floored at 1
-    assert agent.normalise_returns(returns).item() == pytest.approx(0.99 * 0.9 + 0.9)  # 1.791
-    assert agent.normalise_returns(torch.zeros(3, 5)).item() == pytest.approx(0.99 * 1.791)  # range 0: decay only
-    assert "return_scale" in agent.state_dict()  # the EMA travels with checkpoints
-
-
-def test_return_scale_divides_the_reinforce_objective():
-    agent, batch = _agent_and_batch(actor_entropy=0.0)
-    _, _, states = agent.world_model_loss(batch)
-    h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
-    losses = {}
-    for norm in (False, True):
-        agent.args.return_norm = norm
-        agent.return_scale.fill_(1e6)  # S = 0.99e6 + 0.01 * range after the update: the range is negligible
-        torch.manual_seed(3)
-        losses[norm] = agent.behaviour_loss(h, z, batch["cont"].flatten())[0].item()
-    assert losses[False] != 0 and losses[True] == pytest.approx(losses[False] / 0.99e6, rel=1e-3)
-
-
-def test_symlog_critic_reads_values_through_symexp():
-    x = torch.tensor([-(math.e ** 2 - 1), -1.0, 0.0, math.e - 1, 300.0])
-    torch.testing.assert_close(dreamer.symlog(x), torch.tensor([-2.0, -math.log(2), 0.0, 1.0, math.log(301)]))
-    torch.testing.assert_close(dreamer.symexp(dreamer.symlog(x)), x)
-    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY, symlog_critic=True))
-    with torch.no_grad():
-        agent.critic[-1].weight.zero_()
-        agent.critic[-1].bias.fill_(1.0)  # the critic outputs 1 everywhere: symlog(v) = 1, so v = e - 1
-    torch.testing.assert_close(agent.value(agent.critic, torch.zeros(3, agent.wm.feat_dim)),
-                               torch.full((3,), math.e - 1))
-
-
-@pytest.mark.parametrize("symlog_critic", [False, True])
-def test_critic_loss_regresses_the_lambda_return_or_its_symlog(symlog_critic):
+def test_critic_loss_regresses_the_lambda_return():
     # A model that pays r = 1 on every imagined step and never ends (continuation logit 50: d_t = gamma = 0.5), and a
     # target critic that reads v = r / (1 - gamma) = 2 everywhere: every lambda-return is exactly 2. The online critic
-    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2 (plain) or symlog(2) = ln 3, and the weights
+    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2, and the weights
     # w_t = gamma^t for t = 0..4 have the mean (1 + 1/2 + 1/4 + 1/8 + 1/16) / 5 = 0.3875.
-    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY, gamma=0.5, symlog_critic=symlog_critic))
+    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY, gamma=0.5))
     with torch.no_grad():
         for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
-                           (agent.target_critic, math.log(3) if symlog_critic else 2.0)):
+                           (agent.target_critic, 2.0)):
             head[-1].weight.zero_()
             head[-1].bias.fill_(bias)
     h, z = agent.wm.rssm.initial(6, "cpu")
-    _, critic_loss, metrics = agent.behaviour_loss(h, z, torch.ones(6))
-    y = math.log(3) if symlog_critic else 2.0
+    _, critic_loss, metrics = agent.behaviour_loss({"h": h, "z": z, "cont": torch.ones(6)})
+    y = 2.0
     assert metrics["imag_return"] == pytest.approx(2.0, rel=1e-5)
     assert critic_loss.item() == pytest.approx(0.3875 * 0.5 * y ** 2, rel=1e-5)
 
@@ -259,7 +224,7 @@ def test_behaviour_updates_leave_the_world_model_unchanged(env_id):
     actor_before = [p.clone() for p in agent.actor.parameters()]
     h, z = states["h"].detach().flatten(0, 1), states["z"].detach().flatten(0, 1)
     for _ in range(3):
-        actor_loss, critic_loss, metrics = agent.behaviour_loss(h, z, batch["cont"].flatten())
+        actor_loss, critic_loss, metrics = agent.behaviour_loss({"h": h, "z": z, "cont": batch["cont"].flatten()})
         agent._step("actor", actor_loss, agent.actor)
         agent._step("critic", critic_loss, agent.critic)
     assert all(torch.equal(before[k], v) for k, v in agent.wm.state_dict().items())
@@ -307,21 +272,6 @@ def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
     uniform = replay.sample(8, 16, np.random.default_rng(0), "cpu")
     expected = np.random.default_rng(0).integers(0, 1000 - 16 + 1, 8)  # the draw without the option
     np.testing.assert_array_equal(uniform["obs"][:, 0, 0].numpy(), expected)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# acting, planning, checkpoints, main
-# ---------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id", ["HiddenOrderBalls-v0", "Pendulum-v1"])
-def test_cem_planner_acts_with_the_right_shape(env_id):
-    agent, batch = _agent_and_batch(env_id, planner="cem", cem_candidates=16, cem_top=4, cem_iters=2,
-                                    cem_horizon=4)
-    action, (h, z, executed) = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=False)
-    assert action.shape == (1, agent.act_dim) and executed is action  # the state carries a_t
-    if agent.discrete:
-        assert action.sum() == 1 and set(action.unique().tolist()) <= {0.0, 1.0}
-    else:
-        assert action.abs().max() <= 1
 
 
 def _tiny_main_args(tmp_path, env_id="HiddenOrderBalls-v0", **kw):
@@ -391,7 +341,7 @@ def test_open_loop_prediction_shapes():
 
 
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
-                                       (["--planner", "foo"], "--planner"), (["--total-steps", "-5"], "--total-steps"),
+                                       (["--total-steps", "-5"], "--total-steps"),
                                        (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma"),
                                        (["--kl-scale", "-1"], "--kl-scale"), (["--view", "side"], "--view"),
                                        (["--reward-windows", "1.5"], "--reward-windows")])
@@ -452,7 +402,6 @@ def _hand_agent(discrete):
     agent = _agent_and_batch(steps=50)[0]
     agent.discrete = discrete
     agent.args.gamma, agent.args.lambda_, agent.args.actor_entropy = 1.0, 0.5, 0.1
-    agent.args.return_norm = agent.args.symlog_critic = False
     feats = torch.tensor([[[1.0]], [[2.0]], [[3.0]]], requires_grad=True)  # (H + 1, N, F)
     logp = torch.tensor([[-0.5], [-1.0]], requires_grad=True)
     ent = torch.tensor([[1.2], [0.8]], requires_grad=True)
@@ -467,7 +416,7 @@ def test_actor_loss_reinforce_with_target_critic_baseline_and_entropy_by_hand():
     # R_0 = 2 + 0.5 (0.5 * 4 + 0.5 * 6) = 4.5; weights [1, d_0] = [1, 0.5]; advantages R - v = [2.5, 2];
     # loss = -mean_t w_t (logp_t A_t + 0.1 H_t) = -(1 (-1.25 + 0.12) + 0.5 (-2 + 0.08)) / 2 = 1.045
     agent, feats, logp, ent = _hand_agent(discrete=True)
-    actor_loss, critic_loss, metrics = agent.behaviour_loss(None, None, torch.ones(1))
+    actor_loss, critic_loss, metrics = agent.behaviour_loss({"cont": torch.ones(1)})
     assert actor_loss.item() == pytest.approx(1.045, abs=1e-6)
     assert metrics["imag_return"] == pytest.approx(4.5)
     actor_loss.backward()
@@ -484,7 +433,7 @@ def test_actor_loss_dynamics_backpropagation_by_hand():
     # R_0 = s_1 + 0.5 (0.5 * 2 s_1 + 0.5 R_1) and R_1 = s_2 + 0.5 (0.5 * 2 s_2 + 0.5 * 2 s_2) = 2 s_2, so
     # dR_0/ds_1 = 1.5, dR_0/ds_2 = 0.5, dR_1/ds_2 = 2: d loss/ds_1 = -1.5 / 2, d loss/ds_2 = -(0.5 + 0.5 * 2) / 2
     agent, feats, logp, ent = _hand_agent(discrete=False)
-    actor_loss, _, _ = agent.behaviour_loss(None, None, torch.ones(1))
+    actor_loss, _, _ = agent.behaviour_loss({"cont": torch.ones(1)})
     assert actor_loss.item() == pytest.approx(-3.83, abs=1e-6)
     actor_loss.backward()
     torch.testing.assert_close(feats.grad[:, 0, 0], torch.tensor([0.0, -0.75, -0.75]))
@@ -535,7 +484,7 @@ def test_behaviour_loss_reads_the_continuation_at_the_next_state():
     # (d read at s_t: [0.25, 0.5], R_0 = 3.25; weights from d_1: [1, 0.75])
     agent, feats, logp, ent = _hand_agent(discrete=True)
     agent.wm.cont = _Logit()
-    actor_loss, critic_loss, metrics = agent.behaviour_loss(None, None, torch.ones(1))
+    actor_loss, critic_loss, metrics = agent.behaviour_loss({"cont": torch.ones(1)})
     assert metrics["imag_return"] == pytest.approx(4.875)
     assert actor_loss.item() == pytest.approx(1.51375, abs=1e-6)
     # critic: 0.5 mean_t w_t (s_t - R_t)^2 = 0.5 (1 (1 - 4.875)^2 + 0.5 (2 - 7.5)^2) / 2
@@ -592,42 +541,6 @@ def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatc
                                   [0.0 if i in (0, 101, 202) else 1.0 for i in range(243)])
 
 
-def _stub_model_for_cem(agent, continuous):
-    """img_step writes the action into h; reward: action 2 pays 1 (discrete) or -(a - 0.5)^2; always running."""
-    A = agent.act_dim
-
-    def img_step(h, z, action, sample=True):
-        h = torch.zeros_like(h)
-        h[:, :A] = action
-        return h, z, None
-
-    class Head(torch.nn.Module):
-        def __init__(self, fn):
-            super().__init__()
-            self.fn = fn
-
-        def forward(self, f):
-            return self.fn(f)
-
-    agent.wm.rssm.img_step = img_step
-    agent.wm.reward = Head((lambda f: -(f[..., :1] - 0.5) ** 2) if continuous else (lambda f: f[..., 2:3]))
-    agent.wm.cont = Head(lambda f: torch.full_like(f[..., :1], 50.0))
-
-
-def test_cem_planner_finds_the_best_action_of_a_known_model():
-    agent, _ = _agent_and_batch(planner="cem", cem_candidates=64, cem_top=8, cem_iters=4, cem_horizon=3)
-    _stub_model_for_cem(agent, continuous=False)
-    torch.manual_seed(0)
-    h, z = agent.wm.rssm.initial(1, "cpu")
-    torch.testing.assert_close(agent.cem(h, z, explore=False), torch.tensor([[0.0, 0.0, 1.0, 0.0]]))
-    agent, _ = _agent_and_batch("Pendulum-v1", planner="cem", cem_candidates=200, cem_top=20, cem_iters=6,
-                                cem_horizon=3)
-    _stub_model_for_cem(agent, continuous=True)
-    torch.manual_seed(0)
-    h, z = agent.wm.rssm.initial(1, "cpu")
-    assert agent.cem(h, z, explore=False).item() == pytest.approx(0.5, abs=0.05)
-
-
 def test_open_loop_prediction_equals_a_manual_rollout():
     agent, _ = _agent_and_batch()
     env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(agent.args))
@@ -664,7 +577,7 @@ def test_training_is_the_same_however_often_it_evaluates(tmp_path):
     assert _losses(a["run_dir"]) == _losses(b["run_dir"]) and a["model_loss"] == b["model_loss"]
 
 
-def test_eval_only_evaluates_a_checkpoint_with_other_planning_flags(tmp_path, capsys):
+def test_eval_only_evaluates_a_checkpoint_and_its_weights_alone(tmp_path, capsys):
     out = dreamer.main(_tiny_main_args(tmp_path / "train"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
     before = open(ckpt, "rb").read()
@@ -681,9 +594,8 @@ def test_eval_only_evaluates_a_checkpoint_with_other_planning_flags(tmp_path, ca
     weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds: the agent's weights and the args
     state = torch.load(ckpt, weights_only=True)
     torch.save({"agent": state["agent"], "args": state["args"]}, weights_only)
-    cem = dreamer.main(_tiny_main_args(tmp_path / "cem", resume=weights_only, eval_only=True, eval_episodes=1,
-                                       planner="cem", cem_candidates=16, cem_top=4, cem_iters=2, cem_horizon=3))
-    assert np.isfinite(cem["eval_return"])
+    again = dreamer.main(_tiny_main_args(tmp_path / "weights", resume=weights_only, eval_only=True))
+    assert again["step"] == 0 and np.isfinite(again["eval_return"])  # no counters: evaluated as step 0
     argv = ["--resume", ckpt, "--eval-only", "--deter", "64"]
     with pytest.raises(SystemExit):
         dreamer.parse_args(argv)

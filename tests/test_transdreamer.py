@@ -245,57 +245,22 @@ def test_world_model_overfits_a_fixed_batch():
     assert recon[-1] < mean_frame / 2  # and the sprites are reconstructed, not only the background
 
 
-def test_return_scale_is_an_ema_of_the_percentile_range_floored_at_one():
-    agent = td.TransDreamer((4,), 2, True, td.Args(**TINY))
-    returns = torch.arange(101.0).reshape(1, 101)  # Per(R, 5) = 5 and Per(R, 95) = 95 exactly: range 90
-    assert agent.normalise_returns(returns).item() == pytest.approx(1.0)  # S = 0.01 * 90 = 0.9, floored at 1
-    assert agent.normalise_returns(returns).item() == pytest.approx(0.99 * 0.9 + 0.9)  # 1.791
-    assert agent.normalise_returns(torch.zeros(3, 5)).item() == pytest.approx(0.99 * 1.791)  # range 0: decay only
-    assert "return_scale" in agent.state_dict()
-
-
-def test_return_scale_divides_the_reinforce_objective():
-    agent, batch = _agent_and_batch(actor_entropy=0.0)
-    _, _, states = agent.world_model_loss(batch)
-    losses = {}
-    for norm in (False, True):
-        agent.args.return_norm = norm
-        agent.return_scale.fill_(1e6)  # S = 0.99e6 + 0.01 * range after the update: the range is negligible
-        torch.manual_seed(3)
-        start = agent.start_states(states, batch, np.random.default_rng(0))
-        losses[norm] = agent.behaviour_loss(start)[0].item()
-    assert losses[False] != 0 and losses[True] == pytest.approx(losses[False] / 0.99e6, rel=1e-3)
-
-
-def test_symlog_critic_reads_values_through_symexp():
-    x = torch.tensor([-(math.e ** 2 - 1), -1.0, 0.0, math.e - 1, 300.0])
-    torch.testing.assert_close(td.symlog(x), torch.tensor([-2.0, -math.log(2), 0.0, 1.0, math.log(301)]))
-    torch.testing.assert_close(td.symexp(td.symlog(x)), x)
-    agent = td.TransDreamer((4,), 2, True, td.Args(**TINY, symlog_critic=True))
-    with torch.no_grad():
-        agent.critic[-1].weight.zero_()
-        agent.critic[-1].bias.fill_(1.0)  # the critic outputs 1 everywhere: symlog(v) = 1, so v = e - 1
-    torch.testing.assert_close(agent.value(agent.critic, torch.zeros(3, agent.wm.feat_dim)),
-                               torch.full((3,), math.e - 1))
-
-
-@pytest.mark.parametrize("symlog_critic", [False, True])
-def test_critic_loss_regresses_the_lambda_return_or_its_symlog(symlog_critic):
+def test_critic_loss_regresses_the_lambda_return():
     # A model that pays r = 1 on every imagined step and never ends (continuation logit 50: d_t = gamma = 0.5), and a
     # target critic that reads v = r / (1 - gamma) = 2 everywhere: every lambda-return is exactly 2. The online critic
-    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2 (plain) or symlog(2) = ln 3, and the weights
+    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2, and the weights
     # w_t = gamma^t for t = 0..3 (real starts, which never end on this task) have the mean 1.875 / 4 = 0.46875.
-    agent, batch = _agent_and_batch(gamma=0.5, symlog_critic=symlog_critic)
+    agent, batch = _agent_and_batch(gamma=0.5)
     _, _, states = agent.world_model_loss(batch)
     with torch.no_grad():
         for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
-                           (agent.target_critic, math.log(3) if symlog_critic else 2.0)):
+                           (agent.target_critic, 2.0)):
             head[-1].weight.zero_()
             head[-1].bias.fill_(bias)
     start = agent.start_states(states, batch, np.random.default_rng(0))
     assert start["cont"].eq(1).all()
     _, critic_loss, metrics = agent.behaviour_loss(start)
-    y = math.log(3) if symlog_critic else 2.0
+    y = 2.0
     assert metrics["imag_return"] == pytest.approx(2.0, rel=1e-5)
     assert critic_loss.item() == pytest.approx(0.46875 * 0.5 * y ** 2, rel=1e-5)
 
@@ -462,7 +427,6 @@ def _hand_agent(discrete):
     agent = _agent_and_batch(steps=50)[0]
     agent.discrete = discrete
     agent.args.gamma, agent.args.lambda_, agent.args.actor_entropy = 1.0, 0.5, 0.1
-    agent.args.return_norm = agent.args.symlog_critic = False
     feats = torch.tensor([[[1.0]], [[2.0]], [[3.0]]], requires_grad=True)  # (H + 1, N, F)
     logp = torch.tensor([[-0.5], [-1.0]], requires_grad=True)
     ent = torch.tensor([[1.2], [0.8]], requires_grad=True)

@@ -23,7 +23,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 ASSIGNMENTS = {
     "envs": ("envs.py", ["HiddenOrderBalls.step"], "tests/test_envs.py", "balls"),
     "dreamer": ("dreamer.py", ["kl_loss", "lambda_return", "Dreamer.behaviour_loss"], "tests/test_dreamer.py",
-                "kl or lambda or free_nats or actor_loss or critic_loss or behaviour_loss or return_scale"),
+                "kl or lambda or free_nats or actor_loss or critic_loss or behaviour_loss"),
     "transdreamer": ("transdreamer.py", ["episode_mask", "TSSM.context", "TransDreamer.imagine"],
                      "tests/test_transdreamer.py",
                      "changing_step or episode_start or cached_imagination or context_recomputed or parallel_context"),

@@ -1,9 +1,9 @@
 """Does a world model learn HiddenOrderBalls' rare reward events? Trained on a fixed random-policy replay, read on
 fresh episodes.
 
-    python benchmarks/hidden_order_world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1]
+    python research/hidden_order_world_model_fit.py dreamer [--updates 3000] [--steps 40000] [--threads 1]
         [-- SCRIPT FLAGS]
-    python benchmarks/hidden_order_world_model_fit.py transdreamer -- --num-balls 2 --kl-scale 1.0
+    python research/hidden_order_world_model_fit.py transdreamer -- --num-balls 2 --kl-scale 1.0
 
 Collects `--steps` environment steps with uniformly random actions (the agents' random prefill, made as long as a
 whole run) and trains only the world model of `dreamer.py` or `transdreamer.py` (its own loss, optimiser and
@@ -15,9 +15,9 @@ at random). Twice: on the posterior (the new frame seen) and on one step of the 
 imagination; the share of 32 prior samples whose reward is above 1.5). The last column reads the same on the
 paying steps of the training replay itself (fitting them, as against generalising to fresh ones). An actor can only
 learn to collect balls from a model whose prior is high on the paying steps of fresh episodes and low on the others.
-The measured runs are in docs/dreamer/world_model_fit.txt and docs/transdreamer/world_model_fit.txt.
+The measured runs are in research/hidden_order_defaults/{dreamer,transdreamer}_world_model_fit.txt.
 
-    python benchmarks/hidden_order_world_model_fit.py transdreamer --replay runs/RUN/checkpoint.pt [--held-out 50]
+    python research/hidden_order_world_model_fit.py transdreamer --replay runs/RUN/checkpoint.pt [--held-out 50]
 
 With `--replay`, the data is an RL run's own replay instead (its checkpoint holds it; the run's settings are the
 base, flags after `--` override them): its last `--held-out` episodes are the fresh ones, the rest the training
@@ -41,14 +41,12 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(__file__))
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-import hidden_order_memory_probe as probe  # noqa: E402
-from hidden_order_world_model_diagnostics import load_agent  # noqa: E402
-
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # run as a script from anywhere
 import dreamer  # noqa: E402
 import envs  # noqa: E402
 import transdreamer  # noqa: E402
+from research import hidden_order_memory_probe as probe  # noqa: E402
+from research.hidden_order_world_model_diagnostics import load_agent  # noqa: E402
 
 KINDS = {"ball": "collected a ball, round not complete", "round": "completed a round",
          "start": "back onto the start, no reward", "other": "every other step"}

@@ -1,21 +1,21 @@
 """Does Dreamer's actor learn to walk to a ball inside a trained world model that is never updated?
 
-    python benchmarks/hidden_order_actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2]
-        [--return-norm]
-        [--symlog-critic] [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
+    python research/hidden_order_actor_in_frozen_model.py CHECKPOINT [--updates 1000] [--actor-entropy 3e-2]
+        [--gamma 0.95] [--actor-lr 2e-4] [--actor-unimix 0.01]
 
 CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 with the full view (its world model and its replay; the
 labels are read off full-grid frames), e.g. the one that `python dreamer.py --num-balls 1 --view full
---reward-windows 0 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3 --return-norm
---run-dir runs/balls1` writes. First, an MLP of the actor's size is trained by supervised learning on
+--reward-windows 0 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3
+--run-dir runs/balls1` writes (the run behind the entropy choice also passed the `--return-norm` that
+dreamer.py has since dropped). First, an MLP of the actor's size is trained by supervised learning on
 the model's features of replay states to pick a move towards ball 0 (agent and ball read off the frame): its
 held-out accuracy says whether the features carry what the actor needs. Then a fresh actor and critic (with the
 behaviour flags given here, the rest from the checkpoint) are trained only in imagination from the replay's
 windows. Printed every 250 updates, on 2000 replay states: the share where the actor's mode moves towards ball 0
-(`approach`; a random policy: about 0.45), the mean probability of such moves, the policy's entropy, the return
-scale and (one ball only) the reward per step the model predicts along the actor's imagined rollouts beside what
-the real env pays for the same actions from the same states; every 500 updates, over 30 real episodes with mode
-and with sampled actions, the success and the approach share of the mode on the states visited.
+(`approach`; a random policy: about 0.45), the mean probability of such moves, the policy's entropy, and (one ball
+only) the reward per step the model predicts along the actor's imagined rollouts beside what the real env pays for
+the same actions from the same states; every 500 updates, over 30 real episodes with mode and with sampled actions,
+the success and the approach share of the mode on the states visited.
 """
 
 import argparse
@@ -26,11 +26,10 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from hidden_order_world_model_diagnostics import load_agent  # noqa: E402
-
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # run as a script from anywhere
 import dreamer  # noqa: E402
 import envs  # noqa: E402
+from research.hidden_order_world_model_diagnostics import load_agent  # noqa: E402
 
 
 def cell(frame, colour, cell_px=2):
@@ -54,14 +53,14 @@ def last_states(agent, replay, ends):
     """Posterior (h, z) at the last step of the training windows that end at `ends`."""
     T = agent.args.seq_len
     states = agent.world_model_loss({k: v[(ends - T + 1)[:, None] + np.arange(T)] for k, v in replay.items()})[2]
-    return states["h"][:, -1], states["z"][:, -1]
+    return {"h": states["h"][:, -1], "z": states["z"][:, -1]}
 
 
 @torch.no_grad()
 def imagined_and_real_reward(agent, env, replay, ends):
     """Mean reward per step the reward head predicts along the actor's imagined rollouts from replay states, and
     what the real env pays for the same actions from the same states (rebuilt from the frame; one ball only)."""
-    feats, actions, _, _ = agent.imagine(*last_states(agent, replay, ends))
+    feats, actions, _, _ = agent.imagine(last_states(agent, replay, ends))
     imagined = agent.wm.reward(feats[1:]).squeeze(-1)  # (H, N)
     real, u = [], env.unwrapped
     for j, frame in enumerate(replay["obs"].numpy()[ends]):
@@ -98,9 +97,7 @@ def main():
     parser.add_argument("--actor-entropy", type=float)
     parser.add_argument("--actor-lr", type=float)
     parser.add_argument("--actor-unimix", type=float)
-    parser.add_argument("--return-norm", action=argparse.BooleanOptionalAction)
     parser.add_argument("--gamma", type=float)
-    parser.add_argument("--symlog-critic", action=argparse.BooleanOptionalAction)
     parser.add_argument("--threads", type=int, default=1)
     flags = parser.parse_args()
     torch.set_num_threads(flags.threads)
@@ -108,7 +105,7 @@ def main():
     a = agent.args
     if a.view != "full":
         sys.exit(f"{flags.checkpoint}: view {a.view!r}; this check reads cells off full-grid frames (--view full)")
-    for name in ("actor_entropy", "actor_lr", "actor_unimix", "return_norm", "gamma", "symlog_critic"):
+    for name in ("actor_entropy", "actor_lr", "actor_unimix", "gamma"):
         if getattr(flags, name) is not None:
             setattr(a, name, getattr(flags, name))
     replay = state["replay"]
@@ -116,7 +113,7 @@ def main():
     ends = rng.integers(a.seq_len, len(replay["obs"]), 2000)
     labels = approach_labels(replay["obs"].numpy()[ends])
     keep = labels.any(-1)
-    feats, labels = torch.cat(last_states(agent, replay, ends[keep]), -1), torch.as_tensor(labels[keep])
+    feats, labels = torch.cat(list(last_states(agent, replay, ends[keep]).values()), -1), torch.as_tensor(labels[keep])
     train, test = slice(0, len(feats) // 2), slice(len(feats) // 2, None)
     one_ball = env.unwrapped.num_balls == 1
 
@@ -139,21 +136,18 @@ def main():
     agent.actor = dreamer.Actor(agent.wm.feat_dim, agent.act_dim, a.hidden, True, a.actor_unimix)
     agent.critic = dreamer.mlp(agent.wm.feat_dim, a.hidden, 1)
     agent.target_critic = copy.deepcopy(agent.critic).requires_grad_(False)
-    agent.return_scale.zero_()
     adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
     agent.opts = {"actor": adam(agent.actor, a.actor_lr), "critic": adam(agent.critic, a.critic_lr)}
     windows = dreamer.Replay(len(replay["obs"]), replay["obs"].shape[1:], np.uint8, agent.act_dim)
     windows.load_state_dict(replay)
-    print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, return norm {a.return_norm}, "
-          f"gamma {a.gamma}, symlog critic {a.symlog_critic}")
+    print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, gamma {a.gamma}")
     for update in range(flags.updates + 1):
         if update % 250 == 0:
             with torch.no_grad():
                 dist = agent.actor.dist(feats)
             mode_ok = labels[torch.arange(len(labels)), dist.probs.argmax(-1)].float().mean()
             p_ok, entropy = (dist.probs * labels).sum(-1).mean(), dist.entropy().mean()
-            line = (f"update {update}: approach {mode_ok:.2f}, P(approaching move) {p_ok:.2f}, entropy "
-                    f"{entropy:.2f}, return scale {agent.return_scale.item():.1f}")
+            line = f"update {update}: approach {mode_ok:.2f}, P(approaching move) {p_ok:.2f}, entropy {entropy:.2f}"
             if one_ball:
                 line += ", reward per step imagined / real for the same actions %.3f / %.3f" % imagined_and_real_reward(
                     agent, env, replay, ends[keep][:300])
@@ -165,8 +159,8 @@ def main():
         batch = windows.sample(a.batch_size, a.seq_len, rng, "cpu")
         with torch.no_grad():
             states = agent.world_model_loss(batch)[2]
-        actor_loss, critic_loss, _ = agent.behaviour_loss(states["h"].flatten(0, 1), states["z"].flatten(0, 1),
-                                                          batch["cont"].flatten())
+        start = {"h": states["h"].flatten(0, 1), "z": states["z"].flatten(0, 1), "cont": batch["cont"].flatten()}
+        actor_loss, critic_loss, _ = agent.behaviour_loss(start)
         agent._step("actor", actor_loss, agent.actor)
         agent._step("critic", critic_loss, agent.critic)
         if update % a.target_every == 0:

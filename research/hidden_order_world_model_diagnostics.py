@@ -1,7 +1,7 @@
 """What a trained Dreamer / TransDreamer world model gets right on HiddenOrderBalls: reward and sprites.
 
-    python benchmarks/hidden_order_world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
-    python benchmarks/hidden_order_world_model_diagnostics.py transdreamer CHECKPOINT
+    python research/hidden_order_world_model_diagnostics.py dreamer runs/bench_dreamer_balls2_seed0/checkpoint.pt
+    python research/hidden_order_world_model_diagnostics.py transdreamer CHECKPOINT
 
 From the checkpoint's own replay: 200 training windows that end on a step that paid +3 and 200 that end at random;
 prints the reward head's prediction at the last step of each (posterior features, as in training) and the
@@ -15,34 +15,14 @@ a round, walked back onto the start cell, anything else): on the posterior after
 step of the prior before it, which is all that imagination has (the share of 32 prior samples predicting > 1.5).
 """
 
-import dataclasses
 import os
 import sys
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-import dreamer  # noqa: E402
-import envs  # noqa: E402
-import transdreamer  # noqa: E402
-
-
-def load_agent(algo, path):
-    """A trained agent (eval mode) from a checkpoint of `dreamer.py` or `transdreamer.py`.
-    Returns (module, agent, env, checkpoint state)."""
-    module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
-    cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    fields = {f.name for f in dataclasses.fields(module.Args)}  # older checkpoints may hold retired flags
-    saved = {k: v for k, v in state["args"].items() if k in fields}
-    args = module.Args(**{"view": "full", **saved})  # checkpoints without a view predate it: full grid
-    env = envs.make_env(args.env_id, **module.env_kwargs(args))
-    space = env.action_space
-    discrete = hasattr(space, "n")
-    agent = cls(env.observation_space.shape, space.n if discrete else space.shape[0], discrete, args)
-    agent.load_state_dict(state["agent"])
-    return module, agent.eval(), env, state
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # run as a script from anywhere
+from benchmarks.transdreamer_vs_dreamer import load_agent  # noqa: E402
 
 
 def main(algo, path, windows=200, episodes=50):
@@ -75,7 +55,7 @@ def main(algo, path, windows=200, episodes=50):
     with torch.no_grad():
         _, _, states = agent.world_model_loss(batch)
         if algo == "dreamer":
-            feats = agent.imagine(states["h"].flatten(0, 1), states["z"].flatten(0, 1))[0]
+            feats = agent.imagine({"h": states["h"].flatten(0, 1), "z": states["z"].flatten(0, 1)})[0]
         else:
             feats = agent.imagine(agent.start_states(states, batch, np.random.default_rng(0)))[0]
         imagined = agent.wm.reward(feats[1:]).mean()

@@ -1,11 +1,11 @@
 """Can a world model learn the hidden order? Each world model alone, trained on scripted episodes where memory decides
 the reward, read on held-out episodes with the memory probe.
 
-    python benchmarks/hidden_order_memory_fit.py run {rssm,tssm} --window 32 --seed 0 [--updates 15000] [--threads 1]
-    python benchmarks/hidden_order_memory_fit.py table [--update-docs]   # every run's CSV: table, CSV and figure
-    python benchmarks/hidden_order_memory_fit.py probe tssm --window 100 --seed 0 [--update-docs]   # probe's table
+    python research/hidden_order_memory_fit.py run {rssm,tssm} --window 32 --seed 0 [--updates 15000] [--threads 1]
+    python research/hidden_order_memory_fit.py table [--update-docs]   # every run's CSV: table, CSV and figure
+    python research/hidden_order_memory_fit.py probe tssm --window 100 --seed 0 [--update-docs]   # probe's table
 
-Data: `--episodes` scripted 3-ball episodes from the memory probe's driver (benchmarks/hidden_order_memory_probe.py:
+Data: `--episodes` scripted 3-ball episodes from the memory probe's driver (research/hidden_order_memory_probe.py:
 the expert with memory finds the order in the first round; after it, a right or (probability 1/2) a wrong ball at
 every position), 20% random actions after the first round, and after 30% of the completed rounds a 32-48 step
 wander that touches no ball, so that part of the evidence is older than 31 steps; 100 held-out episodes from the
@@ -19,7 +19,7 @@ real context (the rest of a T-row window, at least 17 rows): image MSE per pixel
 imagined steps onto a ball whose predicted reward is within 1.5 of the true one. Each run writes
 runs/memory_fit/{model}_T{window}_seed{seed}.csv (and a checkpoint it resumes from); `table` joins them, and the
 committed rows of runs not in runs/, into runs/memory_fit/memory_fit.csv and memory_fit.png (--update-docs:
-docs/transdreamer/), prints each run every 3000 updates, each cell's means over its runs' last 3,000 updates
+research/hidden_order_memory/), prints each run every 3000 updates, each cell's means over its runs' last 3,000 updates
 (across seeds: mean +- standard deviation), and the known answers on the held-out steps: 3 / 0 / 3 with memory,
 3 / balls left without.
 """
@@ -34,16 +34,15 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(__file__))
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-import hidden_order_memory_probe as probe  # noqa: E402
-
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # run as a script from anywhere
 import dreamer  # noqa: E402
 import envs  # noqa: E402
 import transdreamer  # noqa: E402
+from research import hidden_order_memory_probe as probe  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 OUT = os.path.join(ROOT, "runs", "memory_fit")
+STUDY = os.path.join(ROOT, "research", "hidden_order_memory")  # the committed copies (--update-docs)
 FIELDS = ["model", "window", "seed", "updates", "right", "wrong", "control", "right_cut", "wrong_cut", "image_mse",
           "reward_accuracy", "model_loss", "wall_min"]
 CUT, HORIZON, BALLS = 8, 15, 3
@@ -182,13 +181,13 @@ def table(o):
     rows = []
     for path in sorted(glob.glob(os.path.join(OUT, "*_T*_seed*.csv"))):
         rows += list(csv.DictReader(open(path)))
-    committed = os.path.join(ROOT, "docs", "transdreamer", "memory_fit.csv")
+    committed = os.path.join(STUDY, "memory_fit.csv")
     ran = {(r["model"], r["window"], r["seed"]) for r in rows}
     if os.path.isfile(committed):  # runs not in runs/ keep their committed rows
         rows += [r for r in csv.DictReader(open(committed)) if (r["model"], r["window"], r["seed"]) not in ran]
     if not rows:
         sys.exit(f"no runs in {OUT}: run `hidden_order_memory_fit.py run ...` first")
-    dest = os.path.join(ROOT, "docs", "transdreamer") if o.update_docs else OUT
+    dest = STUDY if o.update_docs else OUT
     os.makedirs(dest, exist_ok=True)
     with open(os.path.join(dest, "memory_fit.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, FIELDS[:-2])
@@ -269,7 +268,7 @@ def probe_run(o):
     text = (f"Memory probe, {name} at {state['updates']} updates, its 100 held-out scripted episodes with {BALLS} "
             f"balls: one prior step's predicted reward (mean of 32 samples)\n\n" + probe.report(groups, CUT))
     print(text)
-    out = os.path.join(ROOT, "docs", "transdreamer", f"memory_fit_probe_{name}.txt") if o.update_docs \
+    out = os.path.join(STUDY, f"memory_fit_probe_{name}.txt") if o.update_docs \
         else os.path.join(OUT, f"{name}_probe.txt")
     with open(out, "w") as f:
         f.write(text + "\n")
@@ -292,9 +291,9 @@ def main():
     q.add_argument("--window", type=int, default=32)
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    q.add_argument("--update-docs", action="store_true", help="write to docs/transdreamer/ instead of runs/")
+    q.add_argument("--update-docs", action="store_true", help="write to research/hidden_order_memory/, not runs/")
     t = sub.add_parser("table", help="join the runs' CSVs into memory_fit.csv and draw memory_fit.png")
-    t.add_argument("--update-docs", action="store_true", help="write to docs/transdreamer/ instead of runs/")
+    t.add_argument("--update-docs", action="store_true", help="write to research/hidden_order_memory/, not runs/")
     o = p.parse_args()
     if o.command != "table" and not HORIZON + 17 <= o.window <= 101:
         sys.exit(f"--window must be in {HORIZON + 17}..101")

@@ -1,11 +1,11 @@
 """Memory probe: does a trained world model's prior know which ball pays next once the order has been seen?
 
-    python benchmarks/hidden_order_memory_probe.py dreamer checkpoints/dreamer_hidden_order_2balls_seed0.pt
-    python benchmarks/hidden_order_memory_probe.py transdreamer CHECKPOINT [--cut 8] [--update-docs]
-    python benchmarks/hidden_order_memory_probe.py dreamer CHECKPOINT --driver agent   # the agent's own episodes
+    python research/hidden_order_memory_probe.py dreamer checkpoints/dreamer_hidden_order_2balls_seed0.pt
+    python research/hidden_order_memory_probe.py transdreamer CHECKPOINT [--cut 8] [--update-docs]
+    python research/hidden_order_memory_probe.py dreamer CHECKPOINT --driver agent   # the agent's own episodes
 
 Drives scripted HiddenOrderBalls episodes (`--driver agent`: the agent acts, labelled alike; the checkpoint's
-ball count and view; seeds 20000-...): in the first round the expert with memory (benchmarks/hidden_order_expert.py)
+ball count and view; seeds 20000-...): in the first round the expert with memory (envs.hidden_order_expert)
 discovers the order by trial; once a round is complete the order has been seen, and from then on, at each
 position of the order, the driver steps onto the right ball or, with probability 1/2, onto a wrong one (every ball
 reappears and the round restarts). The model filters
@@ -27,7 +27,8 @@ a reward head that does not know it; and on the prior's mode (each categorical's
 beside a low sample mean is a prior whose likeliest outcome is right but whose samples spread. The frame errors
 (squared error per pixel in [0, 1] of the decoded frame against x_t) of the prior's mode beside the posterior's
 say whether the prior foresees the frame the step leads to. Writes
-runs/memory_probe/{algo}_{n}balls_seed{k}.txt; --update-docs writes docs/{algo}/memory_probe_{n}balls_seed{k}.txt
+runs/memory_probe/{algo}_{n}balls_seed{k}.txt; --update-docs writes
+research/hidden_order_memory/{algo}/memory_probe_{n}balls_seed{k}.txt
 instead (--tag NAME adds _NAME to the name).
 """
 
@@ -38,11 +39,10 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(__file__))
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from hidden_order_expert import hidden_order_expert, step_towards  # noqa: E402
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # run as a script from anywhere
 
 import envs  # noqa: E402
+from envs import hidden_order_expert, step_towards  # noqa: E402
 
 NONE, RIGHT, WRONG, PAID, CONTROL = range(5)  # the label of a row: what the step into it did
 PAD = 128  # rows of empty episode starts before the first episode: any window up to PAD rows stays in the data
@@ -237,7 +237,7 @@ def main():
     p.add_argument("checkpoint")
     p.add_argument("--episodes", type=int, default=100, help="scripted episodes")
     p.add_argument("--cut", type=int, default=8, help="rows of history under the cut")
-    p.add_argument("--update-docs", action="store_true", help="write the table to docs/ instead of runs/")
+    p.add_argument("--update-docs", action="store_true", help="write to research/hidden_order_memory/, not runs/")
     p.add_argument("--tag", default="", help="adds _TAG to the output's name")
     p.add_argument("--driver", choices=["scripted", "agent"], default="scripted",
                    help="who acts: the scripted driver, or the agent itself (sampled actions; tag _agent)")
@@ -246,7 +246,7 @@ def main():
         sys.exit(f"--episodes must be positive and --cut in 1..{PAD}")
     if not os.path.isfile(o.checkpoint):
         sys.exit(f"checkpoint: no file at {o.checkpoint!r}")
-    from hidden_order_world_model_diagnostics import load_agent
+    from benchmarks.transdreamer_vs_dreamer import load_agent
 
     module, agent, env, _ = load_agent(o.algo, o.checkpoint)
     if agent.args.env_id != "HiddenOrderBalls-v0":
@@ -262,7 +262,7 @@ def main():
     root = os.path.join(os.path.dirname(__file__), "..")
     tag = "".join(f"_{t}" for t in (o.tag, "agent" if o.driver == "agent" else "") if t)
     name = f"{n}balls{tag}_seed{agent.args.seed}.txt"
-    out = (os.path.join(root, "docs", o.algo, f"memory_probe_{name}") if o.update_docs
+    out = (os.path.join(root, "research", "hidden_order_memory", o.algo, f"memory_probe_{name}") if o.update_docs
            else os.path.join(root, "runs", "memory_probe", f"{o.algo}_{name}"))
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
