@@ -345,6 +345,7 @@ class Dreamer(nn.Module):
         self.opts = {name: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
                      for name, module, lr in opts}
         self.updates = 0
+
     def _step(self, name, loss, module):
         self.opts[name].zero_grad(set_to_none=True)
         loss.backward()

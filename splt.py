@@ -1,59 +1,29 @@
 """SPLT Transformer: separate policy and world latents, robust max-min planning over every pair.
 
 Paper: "Addressing Optimism Bias in Sequence Modeling for Reinforcement Learning", Adam Villaflor,
-Zhe Huang, Swapnil Pande, John Dolan, Jeff Schneider, ICML 2022 (PMLR 162). Reference implementation
-checked against: avillaflor/SPLT-transformer (`src/splt_models/splt_transformer.py`,
-`src/models/bundled_transformer.py`, `src/search/ma_trajectory_core.py`,
-`src/envs/toy_car/toy_car.py`).
+Zhe Huang, Swapnil Pande, John Dolan, Jeff Schneider, ICML 2022 (PMLR 162). Reference code:
+avillaflor/SPLT-transformer (`src/splt_models/splt_transformer.py`,
+`src/models/bundled_transformer.py`, `src/search/ma_trajectory_core.py`). Docs, results and the
+reasons for each deviation: docs/splt.md.
 
 Implementation details:
- 1. A window is K transitions (default 10) read as 2K tokens `s_0, a_0, s_1, a_1, ...`; states and
-    actions are z-scored with dataset statistics and embedded by one linear layer each, then
-    LayerNorm, plus learned positions. Rewards and returns are never inputs.
- 2. Four transformers of one class (pre-LN, nanoGPT blocks): a world encoder and a policy encoder
-    that see the whole window (no causal mask), a world decoder and a policy decoder that are
-    causal.
- 3. Latents are bits. Each encoder averages its outputs over the window's tokens and maps them to
-    `n_bits` logits; p = sigmoid(logits), z ~ Bernoulli(p) with a straight-through gradient z =
-    z_hard + (p - sg(p)). Each bit selects one of two learned vectors; their mean goes through
-    Linear + LayerNorm and is added to every token of its decoder (world bits to the world decoder,
-    policy bits to the policy decoder).
- 4. Policy decoder: from the token of s_t, the action a_t (the mean of a unit-variance Gaussian in
-    z-scored units). World decoder: from the token of a_t, the next state as a residual s_{t+1} -
-    s_t, the reward r_t and the return-to-go V_t = sum_{k>t} gamma^(k-t-1) r_k (gamma 0.99), each
-    z-scored.
- 5. Loss: sum over dims of squared z-scored errors (the unit-variance Gaussian NLL up to constants),
-    action term weighted 5, averaged over the valid steps of the window, plus beta * KL(Bernoulli(p)
-    || Bernoulli(1/2)) summed over bits, for both latents. AdamW (0.9, 0.95), lr 3e-4 with linear
-    warm-up and cosine decay to 10%, weight decay 0.1 on matrices only, clip 1.0.
- 6. Planning: `all_latent_codes` enumerates every policy code i and world code j; all 2^(n_pi + n_w)
-    pairs are rolled out together as one batch for `horizon` steps from the last `context` real
-    transitions, alternating the policy decoder (action means) and the world decoder (next-state
-    means), latents fixed over the rollout. Score = sum_{t<h} gamma^t r_t + gamma^h V_{h-1};
-    `robust_choice` takes argmax_i min_j score[i, j] (`--aggregate max|mean` for the optimistic and
-    averaging alternatives); the first action is executed and the plan redone every environment
-    step; near the episode's end the plan stops there (h = min(H, T - t), as the authors' planners).
+ 1. A window is K transitions (10) as 2K tokens s_0, a_0, s_1, ...: z-scored, linearly embedded.
+ 2. Four transformers of one class: world and policy encoders (no mask), world and policy decoders.
+ 3. Latents are bits: Bernoulli(sigmoid(logits)), straight-through; embedded, added to the decoder.
+ 4. Policy decoder: a_t from the token of s_t; world decoder: s_{t+1} - s_t, r_t and V_t from a_t's.
+ 5. Loss: z-scored squared errors (actions weighted 5) + beta * KL(Bernoulli(p) || Bernoulli(1/2)).
+ 6. Planning: every (policy, world) code pair rolled out as one batch; robust_choice: argmax min.
 
-Deviations from the paper and the reference code:
- - Both decoders keep a key-value cache during planning, written in place, so every planned token
-   costs one position, and the real context is run once per latent code, not per candidate (the
-   reference recomputes the window for every step; its D4RL planner crops it to the last
-   `context` transitions, its toy-car planner keeps the whole window). Here the window is `context +
-   horizon` <= K, the trained length.
- - The KL in nats from the logits with log-sigmoids, finite for any logit (the reference: in bits
-   from p).
+Deviations from the paper and the reference code (one line each; the reasons on the docs page):
+ - Both decoders keep a key-value cache while planning (reference: the window recomputed per step).
+ - The KL in nats from the logits with log-sigmoids, finite for any logit (reference: bits, from p).
  - Encoder averages and the loss skip padding past an episode's end.
- - lr 3e-4 with warm-up and cosine decay (the reference: 1e-4, constant).
- - Smaller default sizes (2 layers of 64-d, batch 64) than the paper's (4 of 128-d, 8 heads, batch
-   256: `--n-layer 4 --n-embd 128 --n-head 8 --batch-size 256`), so that training takes minutes on a
-   laptop CPU.
- - Found in a line-by-line reading, none measured alone: each encoder's logits come from one Linear
-   on the token mean (the reference: separate weights for s and a tokens); the decoder heads have no
-   per-token-type layer and the world heads are one Linear; planning sees 5 past transitions plus
-   the current state and trains on windows of 10 (the reference: 4 plus the current, windows of 9);
-   the state loss includes an episode's last step (masked in the reference); the KL in nats makes
-   the effective beta 0.69x the reference's in bits; the defaults see about 4x fewer samples.
-Docs and results: docs/splt.md.
+ - lr 3e-4 with warm-up and cosine decay (reference: 1e-4, constant).
+ - Smaller defaults: 2 layers of 64-d, batch 64 (paper: 4 of 128-d, 8 heads, batch 256).
+ - Each encoder's logits come from one Linear on the token mean (reference: separate s and a weights).
+ - The decoder heads have no per-token-type layer; the world heads are one Linear.
+ - Planning sees 5 past transitions and the current state, windows of 10 (reference: 4, windows of 9).
+ - The state loss includes an episode's last step (masked in the reference).
 """
 
 import argparse
@@ -78,11 +48,6 @@ import envs
 def arg(default, help):
     """A config field: its help text and default are what --help shows."""
     return dataclasses.field(default=default, metadata={"help": help})
-
-
-def flag(name):
-    """The command-line flag of an Args field: batch_size -> --batch-size."""
-    return "--" + name.rstrip("_").replace("_", "-")
 
 
 @dataclass
@@ -120,142 +85,6 @@ class Args:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
 
 
-CHOICES = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
-
-
-def validate(args):
-    """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
-                 "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
-                 "checkpoint_every"]:
-        if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
-    bits = args.n_world + args.n_policy
-    if bits > 10:
-        raise ValueError(f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} "
-                         f"candidates; use at most 10 bits")
-    if args.context + args.horizon > args.window:
-        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in "
-                         f"--window ({args.window}) transitions, the length the decoders learn")
-    if args.n_embd % args.n_head:
-        raise ValueError(f"--n-embd ({args.n_embd}) must be divisible by --n-head ({args.n_head})")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.dropout < 1:
-        raise ValueError("--gamma must be in [0, 1] and --dropout in [0, 1)")
-    if min(args.warmup, args.weight_decay, args.beta, args.action_weight) < 0 or args.lr <= 0:
-        raise ValueError("--lr must be positive; --warmup, --weight-decay, --beta and "
-                         "--action-weight non-negative")
-    for name, allowed in CHOICES.items():
-        if getattr(args, name) not in allowed:
-            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
-                             f"got {getattr(args, name)!r}")
-    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    if args.dataset != "car_following" and not from_file:
-        raise ValueError(f"--dataset must be car_following, minari:ID or an existing .npz file, "
-                         f"got {args.dataset!r}")
-    if args.env_id:  # found now, not after training
-        if args.env_id not in gym.registry:
-            raise ValueError(f"--env-id: unknown environment id {args.env_id!r}")
-        space = envs.make_env(args.env_id).action_space
-        if not isinstance(space, gym.spaces.Box):
-            raise ValueError(f"--env-id: SPLT plans continuous actions; {args.env_id} has a {type(space).__name__} "
-                             f"action space")
-    if args.dataset == "car_following" and args.env_id not in ("", "CarFollowing-v0"):
-        raise ValueError("--env-id: the built-in dataset car_following is evaluated in its own "
-                         "env, CarFollowing-v0; --env-id is for PATH.npz or minari:ID")
-    if os.path.isfile(args.dataset):
-        try:
-            envs.load_dataset(args.dataset)
-        except ValueError as e:  # the file's own problem, named by load_dataset
-            raise ValueError(f"--dataset: {e}") from None
-    if args.eval_only and not args.resume:
-        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
-    if args.resume and not os.path.isfile(args.resume):
-        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
-
-
-RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
-             "checkpoint_every", "eval_only")  # settings a resumed run may change
-PLANNING = ("aggregate", "horizon", "context")  # --eval-only may change these
-
-
-def check_resume(args):
-    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
-    try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
-    now = dataclasses.asdict(args)
-    free = RESUMABLE + (PLANNING if args.eval_only else ())
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
-        vars(args).update(now)
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
-
-
-# ------------------------------------------------- latent maths -----------------------------------
-def all_latent_codes(n_bits):
-    """Every binary code of `n_bits` bits, (2^n_bits, n_bits) float, in counting order: row k is k
-    written in binary with the first column the most significant bit (000, 001, 010, ...)."""
-    k = torch.arange(2 ** n_bits)
-    return ((k[:, None] >> torch.arange(n_bits - 1, -1, -1)) & 1).float()
-
-
-def bernoulli_kl(logits):
-    """KL(Bernoulli(p) || Bernoulli(1/2)) per bit, in nats, with p = sigmoid(logits): p log p + (1 -
-    p) log(1 - p) + log 2. Uses log p = logsigmoid(l), log(1 - p) = logsigmoid(-l), so it is finite
-    for every logit: 0 at p = 1/2, log 2 as p -> 0 or 1. Its gradient is d/dl = l p (1 - p)."""
-    p = torch.sigmoid(logits)
-    return p * F.logsigmoid(logits) + (1 - p) * F.logsigmoid(-logits) + math.log(2.0)
-
-
-def straight_through_bits(logits):
-    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of
-    p."""
-    p = torch.sigmoid(logits)
-    return torch.bernoulli(p.detach()) + (p - p.detach())
-
-
-def robust_choice(returns, aggregate="min"):
-    """returns[i, j]: score of policy code i under world code j. SPLT picks argmax_i min_j
-    returns[i, j]: the policy whose worst world is best. `max` is the optimistic choice (argmax_i
-    max_j), `mean` averages worlds."""
-    per_policy = {"min": lambda r: r.min(1).values, "max": lambda r: r.max(1).values,
-                  "mean": lambda r: r.mean(1)}[aggregate](returns)
-    return int(per_policy.argmax())
-
-
-def plan_score(rewards, gamma):
-    """Score of each rollout: rewards (R, h + 1) holds r_0 .. r_{h-1} and, last, the predicted
-    return-to-go V_{h-1} after r_{h-1}; returns sum_{t<h} gamma^t r_t + gamma^h V_{h-1}, (R,)."""
-    discounts = gamma ** torch.arange(rewards.shape[1], device=rewards.device, dtype=torch.float32)
-    return (rewards * discounts).sum(-1)
-
-
-def episode_length(env):
-    """Steps before truncation: the project envs' own limit, else the registered time limit."""
-    u = env.unwrapped
-    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
-    return limit or (env.spec.max_episode_steps if env.spec else None)
-
-
-def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
-    episode)."""
-    values, running = np.zeros(len(rewards), np.float64), 0.0
-    for t in reversed(range(len(rewards))):
-        values[t] = running
-        running = rewards[t] + gamma * running
-    return values.astype(np.float32)
-
-
 # ------------------------------------------------- networks ---------------------------------------
 class SelfAttention(nn.Module):
     def __init__(self, n_embd, n_head, dropout):
@@ -271,6 +100,7 @@ class SelfAttention(nn.Module):
                    for t in self.qkv(x).split(C, 2))
         if cache is not None:
             k, v = cache.write(layer, k, v)
+        # softmax(q k^T / sqrt(d)) v, masked by `allowed`
         dropout = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, dropout_p=dropout)
         return self.proj(y.transpose(1, 2).reshape(B, L, C))
@@ -436,6 +266,62 @@ class SPLT(nn.Module):
                 "world_logits": world_logits, "policy_logits": policy_logits}
 
 
+# ------------------------------------------------- latent maths -----------------------------------
+def all_latent_codes(n_bits):
+    """Every binary code of `n_bits` bits, (2^n_bits, n_bits) float, in counting order: row k is k
+    written in binary with the first column the most significant bit (000, 001, 010, ...)."""
+    k = torch.arange(2 ** n_bits)
+    return ((k[:, None] >> torch.arange(n_bits - 1, -1, -1)) & 1).float()
+
+
+def bernoulli_kl(logits):
+    """KL(Bernoulli(p) || Bernoulli(1/2)) per bit, in nats, with p = sigmoid(logits): p log p + (1 -
+    p) log(1 - p) + log 2. Uses log p = logsigmoid(l), log(1 - p) = logsigmoid(-l), so it is finite
+    for every logit: 0 at p = 1/2, log 2 as p -> 0 or 1. Its gradient is d/dl = l p (1 - p)."""
+    p = torch.sigmoid(logits)
+    return p * F.logsigmoid(logits) + (1 - p) * F.logsigmoid(-logits) + math.log(2.0)
+
+
+def straight_through_bits(logits):
+    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of
+    p."""
+    p = torch.sigmoid(logits)
+    return torch.bernoulli(p.detach()) + (p - p.detach())
+
+
+def robust_choice(returns, aggregate="min"):
+    """returns[i, j]: score of policy code i under world code j. SPLT picks argmax_i min_j
+    returns[i, j]: the policy whose worst world is best. `max` is the optimistic choice (argmax_i
+    max_j), `mean` averages worlds."""
+    per_policy = {"min": lambda r: r.min(1).values, "max": lambda r: r.max(1).values,
+                  "mean": lambda r: r.mean(1)}[aggregate](returns)
+    return int(per_policy.argmax())
+
+
+def plan_score(rewards, gamma):
+    """Score of each rollout: rewards (R, h + 1) holds r_0 .. r_{h-1} and, last, the predicted
+    return-to-go V_{h-1} after r_{h-1}; returns sum_{t<h} gamma^t r_t + gamma^h V_{h-1}, (R,)."""
+    discounts = gamma ** torch.arange(rewards.shape[1], device=rewards.device, dtype=torch.float32)
+    return (rewards * discounts).sum(-1)
+
+
+def episode_length(env):
+    """Steps before truncation: the project envs' own limit, else the registered time limit."""
+    u = env.unwrapped
+    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
+    return limit or (env.spec.max_episode_steps if env.spec else None)
+
+
+def returns_to_go(rewards, gamma):
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
+    episode)."""
+    values, running = np.zeros(len(rewards), np.float64), 0.0
+    for t in reversed(range(len(rewards))):
+        values[t] = running
+        running = rewards[t] + gamma * running
+    return values.astype(np.float32)
+
+
 def splt_loss(out, targets, valid, action_weight, beta):
     """sum_d ((pred - target) / std)^2 per term (all already z-scored), averaged over valid steps;
     action term weighted; plus beta * sum_bits KL(Bern(p) || Bern(1/2)) averaged over the batch, for
@@ -453,7 +339,9 @@ def splt_loss(out, targets, valid, action_weight, beta):
               "value": sq(out["value"], targets["value"]),
               "kl_world": bernoulli_kl(out["world_logits"]).sum(-1).mean(),
               "kl_policy": bernoulli_kl(out["policy_logits"]).sum(-1).mean()}
+    # the unit-variance Gaussian NLL of each prediction (up to constants), the action's weighted
     total = action_weight * pieces["action"] + pieces["state"] + pieces["reward"] + pieces["value"]
+    # the VAE's KL term of each latent, towards the uniform prior over its bits
     total = total + beta * (pieces["kl_world"] + pieces["kl_policy"])
     return total, pieces
 
@@ -505,6 +393,7 @@ class Windows:
         valid = np.zeros((batch_size, self.K), bool)
         for i, j in enumerate(rng.integers(len(self.index), size=batch_size)):
             e, t = self.index[j]
+            # a window may run past its episode's end: those steps stay zero and invalid
             n = min(self.K, len(self.episodes[e]["reward"]) - t)
             for k, v in self.episodes[e].items():
                 out[k][i, :n] = v[t:t + n]
@@ -560,7 +449,7 @@ class Planner:
         """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h,
         M), states (R, h + 1, N) of every candidate R = P * W over h = `horizon` steps. Each decoder
         keeps a key-value cache: one token per call."""
-        m, a = self.model, self.args
+        m, args = self.model, self.args
         P, W = len(self.policy_codes), len(self.world_codes)
         R = P * W
         off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
@@ -574,6 +463,8 @@ class Planner:
         _, cache_w = m.world_dec(prefix(m.world_dec, W), 0, off_w[:W], KVCache(m.world_dec, W))
         rows = torch.arange(R, device=self.device)
         hp, cache_p, cache_w = hp[rows // W], cache_p.rows(rows // W), cache_w.rows(rows % W)
+        # Alternate the decoders: the policy decoder proposes a_t, the world decoder answers with
+        # s_{t+1}, r_t and V_t; each new token is one cached position per candidate.
         state = obs_n[-1].expand(R, -1)
         rewards = torch.zeros(R, horizon + 1, device=self.device)
         actions, states = [], [state]
@@ -594,7 +485,8 @@ class Planner:
                 new_p = torch.cat([m.policy_dec.embed(act=action[:, None]),
                                    m.policy_dec.embed(state[:, None])], 1)
                 hp, _ = m.policy_dec(new_p, cache_p.n, off_pi, cache_p)
-        scores = plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))
+        # score = sum_t gamma^t r_t + gamma^h V, as a (policy code, world code) matrix
+        scores = plan_score(rewards, args.gamma).view(len(self.policy_codes), len(self.world_codes))
         actions = torch.stack(actions, 1) * m.act_std + m.act_mean
         states = torch.stack(states, 1) * m.obs_std + m.obs_mean
         return scores, actions, states
@@ -603,9 +495,9 @@ class Planner:
     def __call__(self, obs, steps_left=None):
         """The action for `obs`; with `steps_left` (steps until the episode ends, this one included)
         the plan stops at the episode's end: horizon min(H, steps_left), as the authors'."""
-        a = self.args
-        horizon = a.horizon if steps_left is None else max(1, min(a.horizon, steps_left))
-        hist = self.history[-a.context:]
+        args = self.args
+        horizon = args.horizon if steps_left is None else max(1, min(args.horizon, steps_left))
+        hist = self.history[-args.context:]
         obs_t = torch.as_tensor(np.asarray(obs, np.float32).reshape(-1), device=self.device)
         obs_hist = obs_t.new_zeros(0, self.model.obs_dim)
         act_hist = obs_t.new_zeros(0, self.model.act_dim)
@@ -613,7 +505,8 @@ class Planner:
             obs_hist = torch.stack([h[0] for h in hist])
             act_hist = torch.stack([h[1] for h in hist])
         scores, actions, states = self.rollout(obs_hist, act_hist, obs_t, horizon)
-        i = robust_choice(scores, a.aggregate)
+        # the robust choice: the policy code whose worst world code scores best
+        i = robust_choice(scores, args.aggregate)
         self.last_scores, self.last_plan = scores, (actions, states)
         action = actions[i * len(self.world_codes), 0]  # the first action: the policy code's only
         if self.space is not None:
@@ -679,12 +572,14 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    # the data, its windows and the model whose buffers hold the data's statistics
     data, env_id = load_data(args)
     windows = Windows(data, args.gamma, args.window)
     obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
     model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
     opt = make_optimizer(model, args)
     step = 0
+    # resume: the weights, and unless evaluating only, the optimiser and random states
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
@@ -714,6 +609,7 @@ def main(args):
 
     model.train()
     start, step0, totals, row = time.time(), step, [], {}
+    # The loop: sample windows, one AdamW step with the scheduled rate, log, checkpoint.
     for step in range(step0 + 1, (step0 if args.eval_only else args.train_steps) + 1):  # eval-only: none
         for group in opt.param_groups:
             group["lr"] = learning_rate(step - 1, args)
@@ -725,6 +621,7 @@ def main(args):
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         totals.append([loss.item()] + [v.item() for v in pieces.values()])
+        # log: the mean of each loss piece since the last line, to the CSV, TensorBoard and stdout
         if step % args.log_every == 0 or step == args.train_steps:
             mean = np.mean(totals, 0)
             row = {"step": step, "loss": round(float(mean[0]), 5), "lr": group["lr"],
@@ -738,11 +635,13 @@ def main(args):
                   f"state {row['state']:.3f} | reward {row['reward']:.3f} | "
                   f"value {row['value']:.3f} | {row['steps_per_s']:.1f} steps/s", flush=True)
             totals = []
+        # checkpoint: weights, optimiser and random states, written atomically
         if step % args.checkpoint_every == 0 or step == args.train_steps:
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, step, args, rng)
 
     result = {"run_dir": run_dir, "step": max(step, step0), "loss": row.get("loss", float("nan")),
               "steps_per_s": (step - step0) / (time.time() - start) if step > step0 else math.nan}
+    # evaluate: the planner on the env's episodes (CarFollowing-v0: the planners' protocol)
     if env_id:
         model.eval()
         planner = Planner(model, args, envs.make_env(env_id).action_space, device)
@@ -763,6 +662,87 @@ def main(args):
     return result
 
 
+# ------------------------------------------------- command line -----------------------------------
+# The flags of Args, their checks and the resume rules; the algorithm is all above.
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
+CHOICES = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
+
+
+def require(ok, message):
+    """Raise ValueError(message) unless ok."""
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
+                 "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
+                 "checkpoint_every"]:
+        require(getattr(args, name) >= 1, f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    bits = args.n_world + args.n_policy
+    require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; "
+            f"use at most 10 bits")
+    require(args.context + args.horizon <= args.window, f"--context + --horizon ({args.context + args.horizon}) "
+            f"must fit in --window ({args.window}) transitions, the length the decoders learn")
+    require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
+    require(0 <= args.gamma <= 1 and 0 <= args.dropout < 1, "--gamma must be in [0, 1] and --dropout in [0, 1)")
+    require(min(args.warmup, args.weight_decay, args.beta, args.action_weight) >= 0 and args.lr > 0,
+            "--lr must be positive; --warmup, --weight-decay, --beta and --action-weight non-negative")
+    for name, allowed in CHOICES.items():
+        require(getattr(args, name) in allowed,
+                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
+    require(args.dataset == "car_following" or from_file,
+            f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
+    if args.env_id:  # found now, not after training
+        require(args.env_id in gym.registry, f"--env-id: unknown environment id {args.env_id!r}")
+        space = envs.make_env(args.env_id).action_space
+        require(isinstance(space, gym.spaces.Box), f"--env-id: SPLT plans continuous actions; {args.env_id} "
+                f"has a {type(space).__name__} action space")
+    require(args.dataset != "car_following" or args.env_id in ("", "CarFollowing-v0"),
+            "--env-id: the built-in dataset car_following is evaluated in its own env, CarFollowing-v0; "
+            "--env-id is for PATH.npz or minari:ID")
+    if os.path.isfile(args.dataset):
+        try:
+            envs.load_dataset(args.dataset)
+        except ValueError as e:  # the file's own problem, named by load_dataset
+            raise ValueError(f"--dataset: {e}") from None
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
+PLANNING = ("aggregate", "horizon", "context")  # --eval-only may change these
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
+    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
+        default = dataclasses.asdict(Args())
+        now.update({k: v for k, v in saved.items()
+                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        vars(args).update(now)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in free and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
                                      epilog="example: python splt.py --resume CHECKPOINT --eval-only --aggregate max\n"
@@ -770,15 +750,15 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                                action=argparse.BooleanOptionalAction)
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
+                                help=help_, action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
             help_ += "" if field.default == "" else f" (default: {field.default})"
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
-                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
-                                kind.__name__.upper())
+            metavar = None if field.name in CHOICES else kind.__name__.upper()
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -1,77 +1,38 @@
-"""Trajectory Transformer: offline RL, imitation and goal reaching as modelling of discretized
-tokens.
+"""Trajectory Transformer: offline RL, imitation and goal reaching as modelling of discretized tokens.
 
 Paper: "Offline Reinforcement Learning as One Big Sequence Modeling Problem", Michael Janner, Qiyang
-Li, Sergey Levine, 2021, arXiv:2106.02039. Reference implementation checked against:
-jannerm/trajectory-transformer (`trajectory/models/transformers.py`,
-`trajectory/utils/discretization.py`, `trajectory/search/core.py`).
+Li, Sergey Levine, 2021, arXiv:2106.02039. Reference code: jannerm/trajectory-transformer
+(`trajectory/models/transformers.py`, `trajectory/utils/discretization.py`,
+`trajectory/search/core.py`). Docs, results and the reasons for each deviation:
+docs/trajectory_transformer.md.
 
 Implementation details:
- 1. A transition is `[s (N dims), a (M dims), r, V]`, each scalar one token; `V_t = sum_{k>t}
-    gamma^(k-t-1) r_k` is the discounted return-to-go *excluding* r_t (gamma 0.99), computed per
-    episode.
- 2. `Discretizer(data, n_bins, strategy)`: per dimension, quantile bins (equal data mass, the
-    reference's only kind) or uniform bins (equal width); `encode` -> bin index, `decode` -> bin
-    midpoint; values outside the fitted range clip to the end bins. Token id = bin + d * n_bins for
-    dimension d of the transition.
- 3. Episode ends: training windows never cross an episode's end; tokens past the end are padding
-    that the loss masks out (the reference instead fills them with a stop token that stays in the
-    loss; a mask means the model never spends capacity on padding, and planning never needs a stop
-    token).
- 4. GPT in nanoGPT style: pre-LN blocks, learned positions (zero init), causal attention that also
-    hides every value token from every query (the reference's `mask[:, T-1::T] = 0`: value inputs
-    are placeholders when planning), one output head per position within the transition, predicting
-    the bins of the next token.
- 5. Loss: teacher-forced cross-entropy per token, action tokens weighted 5, averaged over unmasked
-    tokens. AdamW (0.9, 0.95), weight decay 0.1 on matrices only, linear warm-up then cosine decay
-    to 10%, clip 1.0.
- 6. Context: at most `--max-tokens` (512, the paper's cap); planning keeps the last `--context`
-    transitions. Training windows are `context + horizon` transitions, so a plan never runs past the
-    positions it learned.
- 7. Decoding is batched over beams with a key-value cache (`Cache`) written in place: each new
-    token costs one position, value tokens (no query sees them) are never stored, the real context
-    is stored once for all beams, expanding beams copies nothing, and beam selection gathers the
-    survivors' keys once per step.
- 8. `Planner.plan` (offline RL, the reference's `beam_plan`): per planned transition, expand every
-    beam `n_expand` times, sample the action tokens after an inverse top-p cut (drop the least likely
-    bins holding 60% of the mass), take reward and value as expectations over their predicted bins,
-    rank beams by sum_{k<=t} gamma^k r_k + gamma^(t+1) V_t, then decode the next state greedily. The
-    first action of the best beam is executed and the plan is redone every step; near the episode's
-    end every plan stops there (horizon min(H, T - t), as the SPLT authors' planners).
- 9. `Planner.imitate` (imitation, goal reaching; `beam_search`): the likelihood beam search of the
-    paper over the planned trajectory (`--horizon` transitions: actions, rewards and states, the
-    unseen value tokens skipped), keeping the `beam_width` most likely sequences token by token; the
-    first action of the best is executed and the search redone every step. Goal reaching places the
-    goal's state tokens (own embedding and positions) before the trajectory. `--decode sample`
-    instead samples the action tokens after the inverse top-p cut (for goal reaching from data that
-    are half random walks, where the most likely action is wrong often enough to trap a
-    deterministic policy).
+ 1. A transition is [s, a, r, V], one token per scalar; V_t = sum_{k>t} gamma^(k-t-1) r_k, gamma 0.99.
+ 2. Discretizer: quantile or uniform bins per dimension, bin midpoints; token = bin + d * n_bins.
+ 3. Episode ends: windows never cross an episode's end; padding past it is masked out of the loss.
+ 4. GPT (nanoGPT): pre-LN blocks, learned positions, causal attention that hides every value token.
+ 5. Loss: teacher-forced cross-entropy per token, actions weighted 5; AdamW, warm-up, cosine decay.
+ 6. Context: at most --max-tokens (512); planning keeps the last --context transitions.
+ 7. Decoding batched over beams with a key-value cache written in place (`Cache`).
+ 8. Planner.plan (offline RL): expand beams, top-p actions, expected r and V, best discounted sum.
+ 9. Planner.imitate (imitation, goal reaching): likelihood beam search; goal tokens come first.
 
-Deviations from the paper and the reference code:
- - A loss mask instead of a stop token (3); windows sized to context + horizon instead of cropping
-   the input during planning (6); a key-value cache (7) where the reference recomputes the whole
-   prefix for every token.
- - Imitation's trajectory likelihood counts the reward tokens (the model learned them) and skips the
-   value tokens, which no query sees (the paper's imitation sequences hold states and actions only).
- - The value placeholder of context transitions is the bin of 0 (the model never attends to it
-   either way).
- - `--termination-penalty` is added to the last reward of a terminal episode, default 0 (the
-   reference replaces that reward with the penalty, -100 on D4RL).
- - Defaults: 2 blocks of 64-d at batch 64 for 15,000 updates, SPLT's model size, a CPU hour (the
-   paper: 4 blocks of 128-d at batch 256; `--n-layer 4 --n-embd 128 --batch-size 256`).
- - Quantile bins share the rare crash reward of the car data with the slowest driving (bin 0 decodes
-   to -49.6 where the crash pays -99): the planner sees a blurred penalty.
- - Found in a line-by-line reading; none measured alone unless said: plans stop at the episode's end
-   (the reference's `plan.py` always plans `horizon` steps; only the SPLT authors stop: changes the
-   last H - 1 plans of an episode); no cropping of the model's input while planning, so it sees all
-   `--context` transitions and trains on `context + horizon` windows (the reference crops to 79
-   tokens and trains on 159-token windows on Hopper at H = 15); in imitation the value placeholder fed as
-   bin 0 is the input whose output predicts the next state's first token (`plan` feeds the value's
-   argmax); goal tokens have learned positions and attend to each other; no residual dropout after
-   the attention projection; the output heads keep PyTorch's default init; the learning rate decays
-   by updates, not by tokens seen; no `k_act` top-k for action tokens (the cdf cut only);
-   `np.quantile` bin edges instead of the reference's strided sort (the same bins up to ties).
-Docs and results: docs/trajectory_transformer.md.
+Deviations from the paper and the reference code (one line each; the reasons on the docs page):
+ - Defaults: 2 blocks of 64-d, batch 64, 15,000 updates (paper: 4 blocks of 128-d, batch 256).
+ - A loss mask on padding instead of a stop token kept in the loss.
+ - Windows of context + horizon transitions instead of cropping the input while planning.
+ - A key-value cache during decoding (reference: the whole prefix recomputed for every token).
+ - The context's value tokens hold the bin of 0 (no query attends to a value token).
+ - --termination-penalty is added to a terminal's last reward, default 0 (reference: -100, replaced).
+ - Quantile bins put the car data's crash reward (-99) in the slowest driving's bin (decoded -49.6).
+ - Imitation's likelihood counts the reward tokens, skips the value tokens (paper: s and a only).
+ - Plans stop at the episode's end (jannerm always plans `horizon` steps; the SPLT authors stop).
+ - The model's input is not cropped while planning (reference: 79 tokens on Hopper at H = 15).
+ - In imitation the value placeholder (bin 0) predicts the next state's first token (plan: argmax).
+ - Goal tokens have learned positions and attend to each other.
+ - No residual dropout after the attention projection; the output heads keep PyTorch's init.
+ - The learning rate decays with updates (reference: with tokens seen).
+ - No `k_act` top-k for action tokens (the cdf cut only); np.quantile edges (reference: a strided sort).
 """
 
 import argparse
@@ -96,11 +57,6 @@ import envs
 def arg(default, help):
     """A config field: its help text and default are what --help shows."""
     return dataclasses.field(default=default, metadata={"help": help})
-
-
-def flag(name):
-    """The command-line flag of an Args field: batch_size -> --batch-size."""
-    return "--" + name.rstrip("_").replace("_", "-")
 
 
 @dataclass
@@ -141,196 +97,6 @@ class Args:
                                  "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
-
-
-CHOICES = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
-           "decode": ("beam", "sample"), "device": ("auto", "cpu", "cuda")}
-
-
-def validate(args):
-    """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens",
-                 "batch_size", "train_steps", "horizon", "context", "beam_width", "n_expand",
-                 "eval_episodes", "log_every", "checkpoint_every"]:
-        if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
-    if args.n_bins < 2:
-        raise ValueError(f"--n-bins must be at least 2, got {args.n_bins}")
-    if args.n_embd % args.n_head:
-        raise ValueError(f"--n-embd ({args.n_embd}) must be divisible by --n-head ({args.n_head})")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.cdf_act < 1 or not 0 <= args.dropout < 1:
-        raise ValueError("--gamma must be in [0, 1], --cdf-act and --dropout in [0, 1)")
-    if args.lr <= 0 or args.warmup < 0 or args.weight_decay < 0:
-        raise ValueError("--lr must be positive, --warmup and --weight-decay non-negative")
-    for name, allowed in CHOICES.items():
-        if getattr(args, name) not in allowed:
-            raise ValueError(f"{flag(name)} must be one of {', '.join(allowed)}, "
-                             f"got {getattr(args, name)!r}")
-    builtin = ("car_following", "car_following_idm", "four_rooms")
-    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    if args.dataset not in builtin and not from_file:
-        raise ValueError(f"--dataset must be one of {', '.join(builtin)}, minari:ID or an existing "
-                         f".npz file, got {args.dataset!r}")
-    if args.env_id and args.env_id not in gym.registry:  # found now, not after training
-        raise ValueError(f"--env-id: unknown environment id {args.env_id!r}")
-    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
-           "four_rooms": "FourRooms-v0"}
-    if args.dataset in own and args.env_id not in ("", own[args.dataset]):
-        raise ValueError(f"--env-id: the built-in dataset {args.dataset} is evaluated in its own "
-                         f"env, {own[args.dataset]}; --env-id is for PATH.npz or minari:ID")
-    if args.task == "goal" and args.dataset != "four_rooms":
-        raise ValueError("--task goal needs --dataset four_rooms (goals are FourRooms cells)")
-    if os.path.isfile(args.dataset):
-        try:
-            envs.load_dataset(args.dataset)
-        except ValueError as e:  # the file's own problem, named by load_dataset
-            raise ValueError(f"--dataset: {e}") from None
-    if args.eval_only and not args.resume:
-        raise ValueError("--eval-only needs --resume CHECKPOINT: the model to evaluate")
-    if args.resume and not os.path.isfile(args.resume):
-        raise ValueError(f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
-
-
-RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
-             "checkpoint_every", "eval_only")  # settings a resumed run may change
-PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")  # --eval-only may change these
-
-
-def check_resume(args):
-    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
-    try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
-    now = dataclasses.asdict(args)
-    free = RESUMABLE + (PLANNING if args.eval_only else ())
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's: `--resume X --eval-only`
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
-        vars(args).update(now)
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
-    if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
-        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "
-                         f"{saved['context'] + saved['horizon']} transitions {args.resume} was trained on")
-
-
-# ------------------------------------------------- tokens -----------------------------------------
-def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
-    episode)."""
-    values, running = np.zeros(len(rewards), np.float64), 0.0
-    for t in reversed(range(len(rewards))):
-        values[t] = running
-        running = rewards[t] + gamma * running
-    return values.astype(np.float32)
-
-
-class Discretizer:
-    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of
-    the data; uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped);
-    decode(bin) -> midpoint."""
-
-    def __init__(self, data, n_bins, strategy="quantile"):
-        data = np.asarray(data, np.float64)
-        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max too)
-            edges = np.quantile(data, np.linspace(0, 1, n_bins + 1), axis=0)
-        elif strategy == "uniform":
-            edges = np.linspace(data.min(0), data.max(0), n_bins + 1)
-        else:
-            raise ValueError(f"strategy must be 'quantile' or 'uniform', got {strategy!r}")
-        self.edges, self.n_bins = edges.T.copy(), n_bins  # (dims, n_bins + 1)
-        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
-
-    def encode(self, x, dims=None):
-        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default:
-        all)."""
-        x = np.asarray(x, np.float64)
-        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
-        bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1
-                         for i, d in enumerate(dims)], -1)
-        return np.clip(bins, 0, self.n_bins - 1)
-
-    def decode(self, bins, dims=None):
-        bins = np.asarray(bins)
-        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
-        return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
-
-    def state_dict(self):
-        return {"edges": torch.from_numpy(self.edges)}
-
-    @classmethod
-    def from_state_dict(cls, state):
-        self = cls.__new__(cls)
-        self.edges = state["edges"].numpy()
-        self.n_bins = self.edges.shape[1] - 1
-        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])
-        return self
-
-
-def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
-    """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D).
-
-    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's
-    hindsight goal, the agent's final position of the episode, is returned beside it."""
-    episodes, goals = [], []
-    for ep in envs.split_episodes(data):
-        rewards = ep["rewards"].astype(np.float64) + termination_penalty * ep["terminals"]
-        obs, actions = ep["observations"].astype(np.float64), ep["actions"].astype(np.float64)
-        if goal_dims is not None:
-            keep = [d for d in range(obs.shape[1]) if d not in goal_dims]
-            goals.append(ep["next_observations"][-1][keep].astype(np.float64))
-            obs = obs[:, keep]
-        actions = actions.reshape(len(obs), -1)
-        episodes.append(np.concatenate([obs, actions, rewards[:, None],
-                                        returns_to_go(rewards, gamma)[:, None]], 1))
-    return episodes, goals
-
-
-def token_weights(obs_dim, act_dim, action_weight):
-    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1,
-    value 1."""
-    return np.array([1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0], np.float32)
-
-
-def token_ids(bins, start, D, n_bins):
-    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) *
-    n_bins."""
-    positions = torch.arange(start, start + bins.shape[-1], device=bins.device)
-    return bins + (positions % D) * n_bins
-
-
-class Windows:
-    """Training windows of `length` transitions, starting at every step of every episode; padded
-    past the end."""
-
-    def __init__(self, episodes, discretizer, length, goals=None):
-        self.length, self.D = length, episodes[0].shape[1]
-        self.bins = [discretizer.encode(ep) for ep in episodes]  # list of (T_e, D)
-        self.goals = [discretizer.encode(g, dims=range(len(g))) for g in goals] if goals else None
-        self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
-
-    def sample(self, batch_size, rng):
-        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal
-        reaching)."""
-        bins = np.zeros((batch_size, self.length, self.D), np.int64)
-        mask = np.zeros((batch_size, self.length, self.D), np.float32)
-        goals = []
-        for i, j in enumerate(rng.integers(len(self.index), size=batch_size)):
-            e, t = self.index[j]
-            piece = self.bins[e][t:t + self.length]
-            bins[i, :len(piece)], mask[i, :len(piece)] = piece, 1.0
-            if self.goals is not None:
-                goals.append(self.goals[e])
-        out = [torch.from_numpy(bins.reshape(batch_size, -1)),
-               torch.from_numpy(mask.reshape(batch_size, -1))]
-        return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
 
 
 # ------------------------------------------------- the GPT ----------------------------------------
@@ -478,6 +244,119 @@ class Cache:
             new[1] += n
 
 
+# ------------------------------------------------- tokens -----------------------------------------
+def returns_to_go(rewards, gamma):
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
+    episode)."""
+    values, running = np.zeros(len(rewards), np.float64), 0.0
+    for t in reversed(range(len(rewards))):
+        values[t] = running
+        running = rewards[t] + gamma * running
+    return values.astype(np.float32)
+
+
+class Discretizer:
+    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of
+    the data; uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped);
+    decode(bin) -> midpoint."""
+
+    def __init__(self, data, n_bins, strategy="quantile"):
+        data = np.asarray(data, np.float64)
+        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max too)
+            edges = np.quantile(data, np.linspace(0, 1, n_bins + 1), axis=0)
+        elif strategy == "uniform":
+            edges = np.linspace(data.min(0), data.max(0), n_bins + 1)
+        else:
+            raise ValueError(f"strategy must be 'quantile' or 'uniform', got {strategy!r}")
+        self.edges, self.n_bins = edges.T.copy(), n_bins  # (dims, n_bins + 1)
+        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
+
+    def encode(self, x, dims=None):
+        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default:
+        all)."""
+        x = np.asarray(x, np.float64)
+        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1
+                         for i, d in enumerate(dims)], -1)
+        return np.clip(bins, 0, self.n_bins - 1)
+
+    def decode(self, bins, dims=None):
+        bins = np.asarray(bins)
+        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
+
+    def state_dict(self):
+        return {"edges": torch.from_numpy(self.edges)}
+
+    @classmethod
+    def from_state_dict(cls, state):
+        self = cls.__new__(cls)
+        self.edges = state["edges"].numpy()
+        self.n_bins = self.edges.shape[1] - 1
+        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])
+        return self
+
+
+def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
+    """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D).
+
+    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's
+    hindsight goal, the agent's final position of the episode, is returned beside it."""
+    episodes, goals = [], []
+    for ep in envs.split_episodes(data):
+        rewards = ep["rewards"].astype(np.float64) + termination_penalty * ep["terminals"]
+        obs, actions = ep["observations"].astype(np.float64), ep["actions"].astype(np.float64)
+        if goal_dims is not None:
+            keep = [d for d in range(obs.shape[1]) if d not in goal_dims]
+            goals.append(ep["next_observations"][-1][keep].astype(np.float64))
+            obs = obs[:, keep]
+        actions = actions.reshape(len(obs), -1)
+        episodes.append(np.concatenate([obs, actions, rewards[:, None],
+                                        returns_to_go(rewards, gamma)[:, None]], 1))
+    return episodes, goals
+
+
+def token_weights(obs_dim, act_dim, action_weight):
+    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1,
+    value 1."""
+    return np.array([1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0], np.float32)
+
+
+def token_ids(bins, start, D, n_bins):
+    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) *
+    n_bins."""
+    positions = torch.arange(start, start + bins.shape[-1], device=bins.device)
+    return bins + (positions % D) * n_bins
+
+
+class Windows:
+    """Training windows of `length` transitions, starting at every step of every episode; padded
+    past the end."""
+
+    def __init__(self, episodes, discretizer, length, goals=None):
+        self.length, self.D = length, episodes[0].shape[1]
+        self.bins = [discretizer.encode(ep) for ep in episodes]  # list of (T_e, D)
+        self.goals = [discretizer.encode(g, dims=range(len(g))) for g in goals] if goals else None
+        self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
+
+    def sample(self, batch_size, rng):
+        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal
+        reaching)."""
+        bins = np.zeros((batch_size, self.length, self.D), np.int64)
+        mask = np.zeros((batch_size, self.length, self.D), np.float32)
+        goals = []
+        for i, j in enumerate(rng.integers(len(self.index), size=batch_size)):
+            e, t = self.index[j]
+            piece = self.bins[e][t:t + self.length]
+            bins[i, :len(piece)], mask[i, :len(piece)] = piece, 1.0
+            if self.goals is not None:
+                goals.append(self.goals[e])
+        out = [torch.from_numpy(bins.reshape(batch_size, -1)),
+               torch.from_numpy(mask.reshape(batch_size, -1))]
+        return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
+
+
+# ------------------------------------------------- loss and planning ------------------------------
 def tt_loss(logits, targets, mask, weights):
     """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i.
 
@@ -592,8 +471,8 @@ class Planner:
     def plan(self, context, obs, horizon=None):
         """Offline RL (the reference's `beam_plan`): the first action's bins of the best beam, after
         planning `horizon` transitions (default --horizon; evaluate() stops at the episode end)."""
-        a = self.args
-        H = horizon or a.horizon
+        args = self.args
+        H = horizon or args.horizon
         logits, cache = self.prefix(context, obs)
         rewards = torch.zeros(1, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
         actions = torch.zeros(1, 0, dtype=torch.long, device=self.device)
@@ -601,12 +480,12 @@ class Planner:
                                   device=self.device)  # bin midpoints of r and V
         for t in range(H):
             beams = len(logits)  # 1 (the prefix) at t = 0, then beam_width
-            index = torch.arange(beams, device=self.device).repeat(a.beam_width * a.n_expand
+            index = torch.arange(beams, device=self.device).repeat(args.beam_width * args.n_expand
                                                                    // beams)
             logits, rewards, actions = logits[index], rewards[index], actions[index]
             cache.push(len(index), self.act_dim + 2)  # child b extends beam b % beams: no copy
             for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
-                token = torch.multinomial(filter_cdf(logits, a.cdf_act).softmax(-1), 1)[:, 0]
+                token = torch.multinomial(filter_cdf(logits, args.cdf_act).softmax(-1), 1)[:, 0]
                 actions = torch.cat([actions, token[:, None]], 1)
                 logits = self.step(token, cache)
             expected = []
@@ -616,13 +495,13 @@ class Planner:
                 if d == 0 or t < H - 1:  # the last value's output (the next state's first token) is never used
                     logits = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
-            keep = plan_score(rewards, a.gamma).topk(a.beam_width).indices
+            keep = plan_score(rewards, args.gamma).topk(args.beam_width).indices
             logits, rewards, actions = logits[keep], rewards[keep], actions[keep]
             if t < H - 1:
                 cache.keep(keep, (H - t) * self.D)  # the survivors' keys, gathered once per step
                 for _ in range(self.obs_dim):  # the next state, greedily
                     logits = self.step(logits.argmax(-1), cache)
-        best = plan_score(rewards, a.gamma).argmax()
+        best = plan_score(rewards, args.gamma).argmax()
         return actions[best, :self.act_dim].cpu().numpy()
 
 
@@ -822,6 +701,89 @@ def main(args):
     return result
 
 
+# ------------------------------------------------- command line -----------------------------------
+# The flags of Args, their checks and the resume rules; the algorithm is all above.
+def flag(name):
+    """The command-line flag of an Args field: batch_size -> --batch-size."""
+    return "--" + name.rstrip("_").replace("_", "-")
+
+
+CHOICES = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
+           "decode": ("beam", "sample"), "device": ("auto", "cpu", "cuda")}
+
+
+def require(ok, message):
+    """Raise ValueError(message) unless ok."""
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(args):
+    """Raise ValueError naming the flag for any nonsensical value."""
+    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens",
+                 "batch_size", "train_steps", "horizon", "context", "beam_width", "n_expand",
+                 "eval_episodes", "log_every", "checkpoint_every"]:
+        require(getattr(args, name) >= 1, f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    require(args.n_bins >= 2, f"--n-bins must be at least 2, got {args.n_bins}")
+    require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
+    require(0 <= args.gamma <= 1 and 0 <= args.cdf_act < 1 and 0 <= args.dropout < 1,
+            "--gamma must be in [0, 1], --cdf-act and --dropout in [0, 1)")
+    require(args.lr > 0 and args.warmup >= 0 and args.weight_decay >= 0,
+            "--lr must be positive, --warmup and --weight-decay non-negative")
+    for name, allowed in CHOICES.items():
+        require(getattr(args, name) in allowed,
+                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
+           "four_rooms": "FourRooms-v0"}  # the built-in datasets and their envs
+    from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
+    require(args.dataset in own or from_file, f"--dataset must be one of {', '.join(own)}, minari:ID or an "
+            f"existing .npz file, got {args.dataset!r}")
+    require(not args.env_id or args.env_id in gym.registry,  # found now, not after training
+            f"--env-id: unknown environment id {args.env_id!r}")
+    require(args.dataset not in own or args.env_id in ("", own.get(args.dataset)),
+            f"--env-id: the built-in dataset {args.dataset} is evaluated in its own env, "
+            f"{own.get(args.dataset)}; --env-id is for PATH.npz or minari:ID")
+    require(args.task != "goal" or args.dataset == "four_rooms",
+            "--task goal needs --dataset four_rooms (goals are FourRooms cells)")
+    if os.path.isfile(args.dataset):
+        try:
+            envs.load_dataset(args.dataset)
+        except ValueError as e:  # the file's own problem, named by load_dataset
+            raise ValueError(f"--dataset: {e}") from None
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:
+        check_resume(args)
+
+
+RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
+             "checkpoint_every", "eval_only")  # settings a resumed run may change
+PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")  # --eval-only may change these
+
+
+def check_resume(args):
+    """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+    except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
+                         f"({type(e).__name__})") from None
+    now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
+    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
+        default = dataclasses.asdict(Args())
+        now.update({k: v for k, v in saved.items()
+                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        vars(args).update(now)
+    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
+              for k, v in now.items() if k not in free and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
+                         f"{', '.join(differ)}")
+    if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
+        raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "
+                         f"{saved['context'] + saved['horizon']} transitions {args.resume} was trained on")
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
                                      epilog="example: python trajectory_transformer.py --task imitation\n"
@@ -829,15 +791,15 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag; argparse adds the default
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                                action=argparse.BooleanOptionalAction)
+        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
+                                help=help_, action=argparse.BooleanOptionalAction)
         else:
             kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
             help_ += "" if field.default == "" else f" (default: {field.default})"
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default, help=help_,
-                                choices=CHOICES.get(field.name), metavar=None if field.name in CHOICES else
-                                kind.__name__.upper())
+            metavar = None if field.name in CHOICES else kind.__name__.upper()
+            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
+                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

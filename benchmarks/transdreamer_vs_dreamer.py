@@ -52,7 +52,7 @@ TASKS = {
                  "--eval-every", "2000", "--eval-episodes", "10", "--kl-scale", "1.0", "--kl-free", "1.0",
                  "--actor-entropy", "3e-3", "--reward-windows", "0"],
 }
-TASK_NAMES = {"balls3mem": "hidden_order_3balls_mem", "balls3": "hidden_order_3balls", "balls2": "hidden_order_2balls",
+TASK_NAMES = {"balls3mem": "hidden_order_3balls_T100", "balls3": "hidden_order_3balls", "balls2": "hidden_order_2balls",
               "pendulum": "pendulum"}
 
 

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
-import make_assignment as ma  # noqa: E402
+from tools import make_assignment as ma
+from tools import mutants
 
 ROOT = ma.ROOT
 
@@ -71,3 +71,10 @@ def test_the_command_line_refuses_bad_input(tmp_path):
         done = subprocess.run([sys.executable, tool, *argv], capture_output=True, text=True)
         assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
     assert inspect.getdoc(ma.make_assignment)
+
+
+def test_every_planted_bug_still_finds_its_line():
+    # tools/mutants.py applies each bug as a substitution of text that must occur exactly once in its module
+    for name, module, old, new, test_file, _ in mutants.MUTANTS:
+        assert open(os.path.join(ROOT, module)).read().count(old) == 1, name
+        assert old != new and os.path.isfile(os.path.join(ROOT, "tests", test_file)), name

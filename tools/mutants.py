@@ -122,8 +122,8 @@ MUTANTS = [
      "self.centers = self.edges[:, :-1].copy()  # (dims, n_bins)", "test_trajectory_transformer.py",
      "decode returns the left edge, not the midpoint"),
     # splt.py
-    ("splt-world-major", "splt.py", "plan_score(rewards, a.gamma).view(len(self.policy_codes), len(self.world_codes))",
-     "plan_score(rewards, a.gamma).view(len(self.world_codes), len(self.policy_codes)).T", "test_splt.py",
+    ("splt-world-major", "splt.py", "plan_score(rewards, args.gamma).view(len(self.policy_codes), len(self.world_codes))",
+     "plan_score(rewards, args.gamma).view(len(self.world_codes), len(self.policy_codes)).T", "test_splt.py",
      "scores reshaped world-major"),
     ("splt-no-final-value", "splt.py", "rewards[:, t + 1] = v * m.value_std + m.value_mean",
      "rewards[:, t + 1] = 0 * v", "test_splt.py", "the rollout score drops the value V_{h-1}"),
@@ -176,8 +176,8 @@ MUTANTS = [
     ("tt-eval-only-keeps-default-plan", "trajectory_transformer.py", "and k not in RESUMABLE and now[k] == default[k]",
      "and k not in RESUMABLE + PLANNING and now[k] == default[k]", "test_trajectory_transformer.py",
      "--eval-only plans with the defaults, not the checkpoint's"),
-    ("splt-planning-flags-refused", "splt.py", "    free = RESUMABLE + (PLANNING if args.eval_only else ())",
-     "    free = RESUMABLE", "test_splt.py", "--eval-only refuses --aggregate"),
+    ("splt-planning-flags-refused", "splt.py", "RESUMABLE + (PLANNING if args.eval_only else ())",
+     "RESUMABLE", "test_splt.py", "--eval-only refuses --aggregate"),
     ("env-column-scalars", "envs.py", "v = v.reshape(-1) if k in FLAT_KEYS and v.ndim == 2 and v.shape[1] == 1 else v",
      "v = v", "test_envs.py", "(N, 1) rewards and terminals not flattened"),
 ]
