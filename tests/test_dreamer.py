@@ -290,6 +290,10 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
     assert out["model_loss"] == again["model_loss"] and out["actor_loss"] == again["actor_loss"]  # same seed
     rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
     assert [int(r["step"]) for r in rows] == [80, 160, 240]
+    # no episode of either env terminates within 240 steps here: HiddenOrderBalls' 100-step episodes end by
+    # truncation, Pendulum's 200 likewise, so every row of the replay continues (a time limit is not an end)
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    assert replay["is_first"].sum() >= 2 and bool((replay["cont"] == 1).all())
 
 
 def test_egocentric_view_with_reward_windows_runs(tmp_path):
@@ -603,3 +607,37 @@ def test_eval_only_evaluates_a_checkpoint_and_its_weights_alone(tmp_path, capsys
     with pytest.raises(SystemExit):
         dreamer.parse_args(["--eval-only"])
     assert "--eval-only needs --resume" in capsys.readouterr().err
+
+
+def test_the_papers_and_the_pages_defaults_are_pinned():
+    # DreamerV2: KL balance 0.8, horizon 15, lambda 0.95, a slow critic copied every 100 updates; the page's
+    # settings: the reference's Atari KL scale 0.1 without free nats, discount 0.99, entropy 3e-2 with 1% unimix
+    args = dreamer.Args()
+    assert (args.kl_balance, args.horizon, args.lambda_, args.target_every) == (0.8, 15, 0.95, 100)
+    assert (args.kl_scale, args.kl_free, args.gamma, args.actor_entropy, args.actor_unimix) == (0.1, 0.0, 0.99, 3e-2,
+                                                                                               0.01)
+    assert (args.latent, args.stoch, args.classes, args.train_every, args.seq_len) == ("categorical", 16, 16, 5, 32)
+
+
+def test_the_slow_critic_is_copied_every_target_every_updates():
+    # update k (counting from 0) copies the critic after its step when k % target_every == 0: with target_every = 2
+    # the slow critic equals the critic after the 1st and 3rd calls and is one step behind after the 2nd
+    agent, batch = _agent_and_batch(target_every=2)
+    same = []
+    for _ in range(3):
+        agent.update(batch)
+        same.append(all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(),
+                                                          agent.target_critic.parameters())))
+    assert same == [True, False, True]
+
+
+def test_the_reconstruction_nll_sums_over_the_pixels():
+    # a decoder that draws 0.5 on every pixel of black 3 x 14 x 14 frames: -log N(0; 0.5, 1) + const summed over
+    # the 588 pixels is 588 * 0.5 * 0.5^2 = 73.5 per frame, and the mean over the window's frames is the same
+    agent, batch = _agent_and_batch()
+    with torch.no_grad():
+        for p in agent.wm.decoder.parameters():
+            p.zero_()
+        agent.wm.decoder.net[-1].bias.fill_(0.5)
+    _, metrics, _ = agent.world_model_loss(dict(batch, obs=torch.zeros_like(batch["obs"])))
+    assert metrics["recon_loss"] == pytest.approx(73.5, rel=1e-6)

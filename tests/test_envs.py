@@ -496,3 +496,19 @@ def test_datasets_accept_column_shaped_scalars():
     bad = dict(flat, rewards=np.zeros((len(flat["rewards"]), 2)))
     with pytest.raises(ValueError, match="'rewards' must have shape"):
         envs._validated(bad, "file")
+
+
+def test_four_rooms_goal_on_the_last_step_terminates_and_is_not_truncated():
+    # the agent in the corner cell (1, 1), the goal right of it: 99 moves up (into the wall, no move), then right
+    env = envs.FourRooms(max_steps=100)
+    env.reset(seed=0)
+    env.agent_cell, env.goal_cell = (1, 1), (1, 2)
+    for step in range(99):
+        _, r, terminated, truncated, _ = env.step(envs.UP)
+        assert (r, terminated, truncated) == (0.0, False, False), step
+    _, r, terminated, truncated, info = env.step(envs.RIGHT)
+    assert (r, terminated, truncated, info["success"]) == (1.0, True, False, True)
+    env.reset(seed=0)
+    env.agent_cell, env.goal_cell = (1, 1), (1, 3)
+    results = [env.step(envs.UP)[2:4] for _ in range(100)]
+    assert results[-1] == (False, True) and all(r == (False, False) for r in results[:-1])  # the limit: truncated

@@ -327,3 +327,21 @@ def test_a_mistyped_or_discrete_env_is_refused_before_training(tmp_path, capsys)
         with pytest.raises(SystemExit):
             splt.parse_args(["--dataset", path, "--env-id", env_id])
         assert "--env-id: " in (err := capsys.readouterr().err) and message in err
+
+
+def test_each_latents_kl_is_summed_over_its_bits():
+    # policy logits [0, 100]: KL(Bern(1/2) || Bern(1/2)) = 0 and KL(Bern(1) || Bern(1/2)) = ln 2, summed: ln 2;
+    # world logits [0]: 0. The loss adds beta times both KLs to the weighted squared errors (all 0 here)
+    B, T = 1, 2
+    zeros = {"action": torch.zeros(B, T, 1), "diff": torch.zeros(B, T, 2), "reward": torch.zeros(B, T),
+             "value": torch.zeros(B, T)}
+    out = dict(zeros, world_logits=torch.zeros(B, 1), policy_logits=torch.tensor([[0.0, 100.0]]))
+    total, pieces = splt.splt_loss(out, zeros, torch.ones(B, T, dtype=torch.bool), action_weight=5.0, beta=0.5)
+    assert pieces["kl_policy"].item() == pytest.approx(math.log(2), rel=1e-5) and pieces["kl_world"].item() == 0.0
+    assert total.item() == pytest.approx(0.5 * math.log(2), rel=1e-5)
+
+
+def test_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
+    args = splt.Args(lr=1.0, warmup=4, train_steps=8)
+    assert [splt.learning_rate(k, args) for k in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert splt.learning_rate(6, args) == pytest.approx(0.55) and splt.learning_rate(8, args) == pytest.approx(0.1)

@@ -439,3 +439,20 @@ def test_a_mistyped_env_is_refused_before_training(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tt.parse_args(["--dataset", path, "--env-id", "CarFolowing-v0"])
     assert "--env-id: unknown environment id 'CarFolowing-v0'" in capsys.readouterr().err
+
+
+def test_the_termination_penalty_is_paid_at_terminals_only():
+    # the same three rows ending in a timeout: no penalty, rewards [1, 2, 3] -> V = [2 + 0.5 * 3, 3, 0]
+    data = {"observations": np.array([[10.0], [11.0], [12.0]]), "actions": np.array([[0.1], [0.2], [0.3]]),
+            "rewards": np.array([1.0, 2.0, 3.0]), "next_observations": np.array([[11.0], [12.0], [13.0]]),
+            "terminals": np.array([False, False, False]), "timeouts": np.array([False, False, True])}
+    episodes, _ = tt.episode_transitions(data, 0.5, termination_penalty=-10.0)
+    np.testing.assert_allclose(episodes[0][:, 2:], [[1, 3.5], [2, 3], [3, 0]], rtol=1e-6)
+
+
+def test_the_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
+    # update k < warmup: lr (k + 1) / warmup, so the first update already learns; then 0.1 + 0.9 (1 + cos) / 2
+    args = tt.Args(lr=1.0, warmup=4, train_steps=8)
+    assert [tt.learning_rate(k, args) for k in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert tt.learning_rate(4, args) == pytest.approx(1.0) and tt.learning_rate(6, args) == pytest.approx(0.55)
+    assert tt.learning_rate(8, args) == pytest.approx(0.1) and tt.learning_rate(100, args) == pytest.approx(0.1)

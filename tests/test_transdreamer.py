@@ -331,6 +331,9 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
     assert out["model_loss"] == again["model_loss"] and out["actor_loss"] == again["actor_loss"]
     rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
     assert [int(r["step"]) for r in rows] == [80, 160, 240]
+    # no episode terminates within 240 steps of either env: every replay row continues (a time limit is no end)
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    assert replay["is_first"].sum() >= 2 and bool((replay["cont"] == 1).all())
 
 
 def test_open_loop_prediction_follows_a_given_plan():
@@ -603,3 +606,46 @@ def test_eval_only_evaluates_a_checkpoint_without_training(tmp_path, capsys):
     with pytest.raises(SystemExit):
         td.parse_args(["--resume", ckpt, "--eval-only", "--n-layer", "3"])
     assert "--n-layer 2 (now 3)" in capsys.readouterr().err
+
+
+def test_the_papers_and_the_pages_defaults_are_pinned():
+    # TransDreamer's reference: KL balance 0.8 with scale 0.1 and no free nats, continuation weight 5 in the
+    # reference (1 here, the page's choice), horizon 15, lambda 0.95, slow critic every 100; K = 256 starts
+    args = td.Args()
+    assert (args.kl_balance, args.kl_scale, args.kl_free, args.horizon, args.lambda_) == (0.8, 0.1, 0.0, 15, 0.95)
+    assert (args.target_every, args.imag_starts, args.eta_reward, args.eta_cont) == (100, 256, 1.0, 1.0)
+    assert (args.deter, args.n_layer, args.n_head, args.seq_len, args.actor_entropy) == (128, 2, 4, 32, 3e-2)
+
+
+def test_the_loss_weights_the_reward_and_continuation_terms_by_their_own_eta():
+    # model_loss = recon + eta_r * reward + eta_c * cont + kl_scale * kl_loss, and without free nats the balanced
+    # loss has the KL's value: distinct weights 2 and 3 tell the two terms apart
+    agent, batch = _agent_and_batch(eta_reward=2.0, eta_cont=3.0, kl_scale=0.1, kl_free=0.0)
+    _, m, _ = agent.world_model_loss(batch)
+    assert m["reward_loss"] != m["cont_loss"]
+    want = m["recon_loss"] + 2.0 * m["reward_loss"] + 3.0 * m["cont_loss"] + 0.1 * m["kl"]
+    assert m["model_loss"] == pytest.approx(want, rel=1e-5)
+
+
+def test_imagination_starts_cover_every_allowed_step_up_to_the_latest():
+    # with T = 10 and H = 4 a start sees at most C = T - 1 - H = 5 real tokens: t is drawn from 0 .. 5, both ends
+    agent, batch = _agent_and_batch()
+    states = agent.wm.tssm.observe(agent.wm.encoder(batch["obs"].flatten(0, 1)).unflatten(0, batch["obs"].shape[:2]),
+                                   batch["prev_action"], batch["is_first"])
+    rng = np.random.default_rng(0)
+    drawn = set()
+    for _ in range(20):
+        drawn |= set(agent.start_states(states, batch, rng)["t"].tolist())
+    assert drawn == set(range(6))
+
+
+def test_the_slow_critic_is_copied_every_target_every_updates():
+    # update k (counting from 0) copies the critic after its step when k % target_every == 0: with target_every = 2
+    # the slow critic equals the critic after the 1st and 3rd calls and is one step behind after the 2nd
+    agent, batch = _agent_and_batch(target_every=2)
+    rng, same = np.random.default_rng(0), []
+    for _ in range(3):
+        agent.update(batch, rng)
+        same.append(all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(),
+                                                          agent.target_critic.parameters())))
+    assert same == [True, False, True]
