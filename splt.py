@@ -467,7 +467,7 @@ class Planner:
         # s_{t+1}, r_t and V_t; each new token is one cached position per candidate.
         state = obs_n[-1].expand(R, -1)
         rewards = torch.zeros(R, horizon + 1, device=self.device)
-        actions, states = [], [state]
+        acts, states = [], [state]
         for t in range(horizon):
             action = m.action_head(hp[:, -1])  # (R, M) z-scored a_t
             tokens = m.world_dec.embed(act=action[:, None])
@@ -479,7 +479,7 @@ class Planner:
             rewards[:, t + 1] = v * m.value_std + m.value_mean  # V_t closes the score at step t
             nxt = state * m.obs_std + m.obs_mean + diff * m.diff_std + m.diff_mean  # s_t + ds
             state = (nxt - m.obs_mean) / m.obs_std
-            actions.append(action)
+            acts.append(action)
             states.append(state)
             if t < horizon - 1:
                 new_p = torch.cat([m.policy_dec.embed(act=action[:, None]),
@@ -487,7 +487,7 @@ class Planner:
                 hp, _ = m.policy_dec(new_p, cache_p.n, off_pi, cache_p)
         # score = sum_t gamma^t r_t + gamma^h V, as a (policy code, world code) matrix
         scores = plan_score(rewards, args.gamma).view(len(self.policy_codes), len(self.world_codes))
-        actions = torch.stack(actions, 1) * m.act_std + m.act_mean
+        actions = torch.stack(acts, 1) * m.act_std + m.act_mean
         states = torch.stack(states, 1) * m.obs_std + m.obs_mean
         return scores, actions, states
 

@@ -43,7 +43,7 @@ class RecomputePlanner(splt.Planner):
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
         obs_seq, act_seq = obs_n[None].expand(R, -1, -1), act_n[None].expand(R, -1, -1)
         rewards = torch.zeros(R, horizon + 1)
-        actions, states = [], [obs_seq[:, -1]]
+        acts, states = [], [obs_seq[:, -1]]
         for t in range(horizon):
             tokens = lambda dec: torch.cat([dec.embed(obs_seq[:, :-1], act_seq), dec.embed(obs_seq[:, -1:])], 1)
             hp, _ = m.policy_dec(tokens(m.policy_dec), 0, off_pi)
@@ -54,10 +54,10 @@ class RecomputePlanner(splt.Planner):
             rewards[:, t], rewards[:, t + 1] = r * m.reward_std + m.reward_mean, v * m.value_std + m.value_mean
             nxt = obs_seq[:, -1] * m.obs_std + m.obs_mean + diff * m.diff_std + m.diff_mean
             obs_seq = torch.cat([obs_seq, ((nxt - m.obs_mean) / m.obs_std)[:, None]], 1)
-            actions.append(action)
+            acts.append(action)
             states.append(obs_seq[:, -1])
         scores = splt.plan_score(rewards, self.args.gamma).view(len(self.policy_codes), len(self.world_codes))
-        return scores, torch.stack(actions, 1) * m.act_std + m.act_mean, torch.stack(states, 1) * m.obs_std + m.obs_mean
+        return scores, torch.stack(acts, 1) * m.act_std + m.act_mean, torch.stack(states, 1) * m.obs_std + m.obs_mean
 
 
 def time_planner(planner, n_steps=200):

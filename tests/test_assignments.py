@@ -78,3 +78,24 @@ def test_every_planted_bug_still_finds_its_line():
     for name, module, old, new, test_file, _ in mutants.MUTANTS:
         assert open(os.path.join(ROOT, module)).read().count(old) == 1, name
         assert old != new and os.path.isfile(os.path.join(ROOT, "tests", test_file)), name
+
+
+@pytest.mark.parametrize("name", sorted(ma.ASSIGNMENTS))
+def test_no_line_of_the_answer_survives_anywhere_in_the_student_copy(tmp_path, name):
+    script, functions, test_file, _ = ma.ASSIGNMENTS[name]
+    answers = ma.answer_lines(open(os.path.join(ROOT, script)).read(), functions)
+    assert len(answers) >= 10  # the bodies are real code, not a line or two
+    report = ma.make_assignment(str(tmp_path), script, functions)
+    assert "tools/mutants.py" in report["left out"] and os.path.isfile(tmp_path / test_file)
+    for folder, _, names in os.walk(tmp_path):
+        for file_name in names:
+            try:
+                text = open(os.path.join(folder, file_name), encoding="utf-8").read()
+            except UnicodeDecodeError:  # weights and figures
+                continue
+            norm = [" ".join(line.split()) for line in text.splitlines()]
+            found = [a for a in answers if any(a in line for line in norm)]
+            assert not found, f"{os.path.relpath(os.path.join(folder, file_name), tmp_path)}: {found[:2]}"
+    if name == "dreamer":  # the twin in the other world-model script is blanked too
+        assert {"transdreamer.py lambda_return", "transdreamer.py kl_loss",
+                "transdreamer.py TransDreamer.behaviour_loss"} <= set(report["blanked"])

@@ -371,14 +371,14 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     fresh = td.TransDreamer(env.observation_space.shape, 4, True, args)
     assert any(not torch.equal(a, b) for a, b in zip(fresh.wm.parameters(), agents[0].wm.parameters()))
     obs = torch.as_tensor(env.reset(seed=3)[0])[None]
-    actions = []
+    chosen = []
     for agent in agents:
         history = agent.initial_state("cpu")
         torch.manual_seed(5)  # the posterior is sampled
         for _ in range(3):
             action, history = agent.act(obs, history, explore=False)
-        actions.append(action)
-    torch.testing.assert_close(actions[0], actions[1])
+        chosen.append(action)
+    torch.testing.assert_close(chosen[0], chosen[1])
     resumed = td.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
     assert resumed["step"] == 320 and resumed["updates"] > counters["updates"]
     assert [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))] == [80, 160, 240, 320]

@@ -9,6 +9,11 @@ Copies the repository (its tracked files, or every file but runs/ and .git/ outs
 replaces the body of each named function of SCRIPT (a method as Class.method) by
 `raise NotImplementedError(...)`, keeping its signature, decorators and docstring. The grading tests of each
 exercise then fail until the student's code is right: `python -m pytest -k "..."` as docs/assignments.md gives.
+
+No answer survives elsewhere in the copy: every function of another Python file that holds a line of a blanked
+body (whitespace-normalised, at least 20 characters) is blanked too, such as the twin in the other world-model
+script, and a file that holds one outside any function is left out, as are the instructor's tools (`mutants.py`
+quotes the lines it mutates). The tool prints what it blanked and left out besides the exercise.
 """
 
 import argparse
@@ -18,6 +23,7 @@ import shutil
 import subprocess
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+INSTRUCTOR_ONLY = ("tools/mutants.py",)  # never in a student copy: it quotes the correct lines
 
 # name: (script, functions to write, the grading tests' file and -k expression); docs/assignments.md explains each
 ASSIGNMENTS = {
@@ -51,6 +57,14 @@ def find_function(tree, name):
                 None)
 
 
+def _body_start(node):
+    """The index of a function's first line after its docstring (the lines `blank` keeps end there)."""
+    body = node.body
+    has_doc = isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+        and isinstance(body[0].value.value, str)
+    return body[0].end_lineno if has_doc else body[0].lineno - 1
+
+
 def blank(source, names):
     """`source` with each function in `names` reduced to its signature, docstring and a NotImplementedError."""
     tree, lines = ast.parse(source), source.splitlines(keepends=True)
@@ -59,16 +73,58 @@ def blank(source, names):
         node = find_function(tree, name)
         if node is None:
             raise ValueError(f"no function {name!r} (a top-level function, or Class.method)")
-        body = node.body
-        has_doc = isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
-            and isinstance(body[0].value.value, str)
-        first = body[0].end_lineno if has_doc else body[0].lineno - 1  # lines kept: up to the docstring's end
-        indent = " " * body[0].col_offset
-        spans.append((first, node.end_lineno, f'{indent}raise NotImplementedError("{name}: your code here '
-                                              f'(docs/assignments.md)")\n'))
+        indent = " " * node.body[0].col_offset
+        spans.append((_body_start(node), node.end_lineno, f'{indent}raise NotImplementedError("{name}: your code here '
+                                                          f'(docs/assignments.md)")\n'))
     for first, last, text in sorted(spans, reverse=True):  # bottom up: earlier line numbers stay valid
         lines[first:last] = [text]
     return "".join(lines)
+
+
+def _norm(line):
+    return " ".join(line.split())
+
+
+def _functions(tree):
+    """(qualified name, FunctionDef) of every top-level function and method of a module."""
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            yield node.name, node
+        if isinstance(node, ast.ClassDef):
+            for sub in node.body:
+                if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    yield f"{node.name}.{sub.name}", sub
+
+
+def answer_lines(source, names):
+    """The lines of the bodies that `blank(source, names)` removes, whitespace-normalised, of 20 characters or more,
+    except those the blanked script still shows elsewhere (a boilerplate line of another function)."""
+    lines, removed = source.splitlines(), set()
+    for name, node in _functions(ast.parse(source)):
+        if name in names:
+            first = _body_start(node)
+            removed |= {_norm(line) for line in lines[first:node.end_lineno]}
+    return {line for line in removed if len(line) >= 20} - leaking(blank(source, names), removed)
+
+
+def leaking(text, answers):
+    """The answer lines that some line of `text` contains."""
+    norm = [_norm(line) for line in text.splitlines()]
+    return {a for a in answers if any(a in line for line in norm)}
+
+
+def without_answers(rel, text, answers):
+    """`text` of file `rel` with every function that holds an answer line blanked, and the names blanked; None when
+    an answer line stands outside any function (the file is then left out of the copy)."""
+    if not leaking(text, answers):
+        return text, []
+    if not rel.endswith(".py") or rel.startswith("tests/"):  # a grading test is never blanked
+        return None, []
+    lines = text.splitlines()
+    names = [name for name, node in _functions(ast.parse(text))
+             if leaking("\n".join(lines[node.lineno - 1:node.end_lineno]), answers)]
+    text = blank(text, names)
+    return (None, []) if leaking(text, answers) else (text, names)
 
 
 def repository_files():
@@ -88,18 +144,36 @@ def repository_files():
 
 
 def make_assignment(out, script, names):
-    """Write the student copy to `out` (which must not exist yet or be empty)."""
+    """Write the student copy to `out` (which must not exist yet or be empty); returns what else it blanked
+    (`"file name"`) and left out."""
     path = os.path.join(ROOT, script)
     if not script.endswith(".py") or not os.path.isfile(path):
         raise ValueError(f"SCRIPT: no Python file {script!r} in the repository")
     blanked = blank(open(path).read(), names)
     if os.path.exists(out) and os.listdir(out):
         raise ValueError(f"--out: {out} exists and is not empty")
+    answers, report = answer_lines(open(path).read(), names), {"blanked": [], "left out": []}
     for rel in repository_files():
-        os.makedirs(os.path.dirname(os.path.join(out, rel)) or out, exist_ok=True)
-        shutil.copy2(os.path.join(ROOT, rel), os.path.join(out, rel))
-    with open(os.path.join(out, script), "w") as f:
-        f.write(blanked)
+        if rel in INSTRUCTOR_ONLY:
+            report["left out"].append(rel)
+            continue
+        dest = os.path.join(out, rel)
+        os.makedirs(os.path.dirname(dest) or out, exist_ok=True)
+        if rel == script:
+            text, also = blanked, []
+        else:
+            try:
+                text, also = without_answers(rel, open(os.path.join(ROOT, rel), encoding="utf-8").read(), answers)
+            except (UnicodeDecodeError, SyntaxError):  # weights, figures: no source to hold an answer
+                shutil.copy2(os.path.join(ROOT, rel), dest)
+                continue
+        if text is None:
+            report["left out"].append(rel)
+            continue
+        report["blanked"] += [f"{rel} {name}" for name in also]
+        with open(dest, "w", encoding="utf-8") as f:
+            f.write(text)
+    return report
 
 
 def main():
@@ -121,10 +195,13 @@ def main():
     if not o.out or not o.script or not o.functions:
         p.error("--out DIR and SCRIPT FUNCTION... (or --assignment NAME) are required")
     try:
-        make_assignment(o.out, o.script, o.functions)
+        report = make_assignment(o.out, o.script, o.functions)
     except ValueError as e:
         p.error(str(e))
     print(f"wrote a student copy to {o.out} with {', '.join(o.functions)} of {o.script} to write")
+    for what, items in report.items():
+        if items:
+            print(f"{what}, as they hold lines of the answer: {', '.join(items)}")
     if o.assignment:
         _, _, tests, expr = ASSIGNMENTS[o.assignment]
         print(f"grade it with: cd {o.out} && python -m pytest {tests} -k \"{expr}\"")
