@@ -2,6 +2,7 @@
 tests fail on the blanked copy (the suite itself shows that they pass on the original)."""
 
 import ast
+import csv
 import inspect
 import os
 import subprocess
@@ -99,3 +100,31 @@ def test_no_line_of_the_answer_survives_anywhere_in_the_student_copy(tmp_path, n
     if name == "dreamer":  # the twin in the other world-model script is blanked too
         assert {"transdreamer.py lambda_return", "transdreamer.py kl_loss",
                 "transdreamer.py TransDreamer.behaviour_loss"} <= set(report["blanked"])
+
+
+def test_grading_marks_each_submission_by_function_and_survives_broken_ones(tmp_path):
+    # four students of the envs exercise: a correct step, one that pays 2 for a ball, one that does not parse and one
+    # that loops forever; each is graded, and only the broken function loses its marks
+    source = open(os.path.join(ROOT, "envs.py")).read()
+    variants = {"right": source, "wrong": source.replace("else 3.0", "else 2.0"),
+                "broken": source.replace("def _checked(action, space):", "def _checked(action, space)"),
+                "loops": source.replace("        action = _checked(action, self.action_space)\n        self.steps",
+                                        "        while True:\n            pass\n        self.steps", 1)}
+    assert all(v != source for k, v in variants.items() if k != "right")
+    for student, text in variants.items():
+        (tmp_path / student).mkdir()
+        (tmp_path / student / "envs.py").write_text(text)
+    tool = os.path.join(ROOT, "tools", "grade.py")
+    out = tmp_path / "grades.csv"
+    done = subprocess.run([sys.executable, tool, "envs", *(str(tmp_path / s) for s in variants), "--csv", str(out),
+                           "--time-limit", "5"], capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {r["student"]: r for r in csv.DictReader(open(out))}
+    total = int(rows["right"]["total"])
+    assert total >= 10 and {r["total"] for r in rows.values()} == {str(total)}
+    assert rows["right"]["passed"] == str(total) and rows["right"]["first failure"] == ""
+    assert 0 < int(rows["wrong"]["passed"]) < total and "assert" in rows["wrong"]["first failure"]
+    assert rows["broken"]["passed"] == "0" and "does not parse" in rows["broken"]["first failure"]
+    assert rows["loops"]["passed"] == "0" and "ran past 5.0 s" in rows["loops"]["first failure"]
+    done = subprocess.run([sys.executable, tool, "nope", str(tmp_path / "right")], capture_output=True, text=True)
+    assert done.returncode == 2 and "exercise" in done.stderr and "Traceback" not in done.stderr
