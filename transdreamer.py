@@ -436,8 +436,8 @@ class TransDreamer(nn.Module):
         return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
 
     def behaviour_loss(self, start):
-        """Actor and critic losses (DreamerV2 eq. 5, 6) on trajectories imagined from the N states of
-        `start`; the world model's parameters get no gradient. Returns (actor loss, critic loss, metrics)."""
+        """Actor and critic losses (DreamerV2 eq. 5, 6) imagined from the N states of `start`, model frozen.
+        Returns (actor loss, critic loss, {actor_loss, critic_loss, actor_entropy, imag_return: mean R_0})."""
         args = self.args
         with frozen(self.wm):
             feats, actions, logp, ent = self.imagine(start)
