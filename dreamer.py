@@ -40,6 +40,7 @@ import json
 import os
 import random
 import time
+import types
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -636,9 +637,12 @@ def main(args):
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(run_dir)
+    try:  # TensorBoard is optional: without it metrics.csv is the whole log
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(run_dir)
+    except ImportError:
+        print("tensorboard is not installed: logging to metrics.csv only", flush=True)
+        writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
     csv_path = os.path.join(run_dir, "metrics.csv")
     csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends
     log = csv.DictWriter(csv_file, CSV_FIELDS)

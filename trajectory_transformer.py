@@ -43,6 +43,7 @@ import math
 import os
 import random
 import time
+import types
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -642,9 +643,12 @@ def main(args):
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(run_dir)
+    try:  # TensorBoard is optional: without it metrics.csv is the whole log
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(run_dir)
+    except ImportError:
+        print("tensorboard is not installed: logging to metrics.csv only", flush=True)
+        writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
     csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
     fields = ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"]
     log = csv.DictWriter(csv_file, fields)
