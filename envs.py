@@ -283,10 +283,11 @@ def car_following_dataset(num_steps=100_000, seed=0, headway=None):
     return collect_dataset(CarFollowing(), policy, num_steps, seed)
 
 
-def car_following_protocol(policy, num_episodes=100):
+def car_following_protocol(policy, num_episodes=100, report=None):
     """The planners' protocol: episode i is seeded with i, its lead stops iff i is even; (returns, crashed).
 
-    `policy(obs) -> action` may have a `reset()` method, called before each episode.
+    `policy(obs) -> action` may have a `reset()` method, called before each episode; `report(returns, crashed)`,
+    when given, is called after each with the lists so far.
     """
     env, returns, crashed = CarFollowing(), [], []
     for i in range(num_episodes):
@@ -298,6 +299,8 @@ def car_following_protocol(policy, num_episodes=100):
             total, done = total + r, terminated or truncated
         returns.append(total)
         crashed.append(bool(terminated))
+        if report:
+            report(returns, crashed)
     return returns, crashed
 
 

@@ -517,19 +517,25 @@ class Planner:
         return action.cpu().numpy().astype(np.float32)
 
 
-def evaluate(planner, env_id, episodes):
+def evaluate(planner, env_id, episodes, every=30.0):
     """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the
     planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
-    seeded 10_000 + i."""
-    steps, length = [0], episode_length(envs.make_env(env_id))
+    seeded 10_000 + i. A progress line at least every `every` seconds."""
+    steps, length, clock = [0], episode_length(envs.make_env(env_id)), [time.time()] * 2
 
     def policy(obs):
         steps[0] += 1
         return planner(obs, None if length is None else length - len(planner.history))
 
+    def report(returns, crashed):  # episodes done, the running return and crash rate, the time left
+        if time.time() - clock[1] >= every and len(returns) < episodes:
+            clock[1], left = time.time(), (time.time() - clock[0]) / len(returns) * (episodes - len(returns))
+            print(f"evaluation: {len(returns)}/{episodes} episodes | return {np.mean(returns):.2f} | crash rate "
+                  f"{np.mean(crashed):.2f} | about {left / 60:.1f} min left", flush=True)
+
     policy.reset = planner.reset
     if env_id == "CarFollowing-v0":
-        returns, crashed = envs.car_following_protocol(policy, episodes)
+        returns, crashed = envs.car_following_protocol(policy, episodes, report)
         return returns, crashed, steps[0]
     env, returns, crashed = envs.make_env(env_id), [], []
     for i in range(episodes):
@@ -541,6 +547,7 @@ def evaluate(planner, env_id, episodes):
             total, done = total + float(r), terminated or truncated
         returns.append(total)
         crashed.append(bool(terminated))
+        report(returns, crashed)
     return returns, crashed, steps[0]
 
 
@@ -573,23 +580,26 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    # the data, its windows and the model whose buffers hold the data's statistics
-    data, env_id = load_data(args)
-    windows = Windows(data, args.gamma, args.window)
-    obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
-    model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
-    opt = make_optimizer(model, args)
-    step = 0
-    # resume: the weights, and unless evaluating only, the optimiser and random states
-    if args.resume:
+    if args.eval_only:  # the model alone: the data's statistics are in its buffers, no dataset to rebuild
+        model, opt = load_model(args.resume, device)[0], None
+        step = torch.load(args.resume, map_location="cpu", weights_only=True)["step"]
+        env_id = "CarFollowing-v0" if args.dataset == "car_following" else args.env_id
+    else:  # the data, its windows and the model whose buffers hold the data's statistics
+        data, env_id = load_data(args)
+        windows = Windows(data, args.gamma, args.window)
+        obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
+        model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
+        opt, step = make_optimizer(model, args), 0
+        print(f"{len(windows.episodes)} episodes, {len(windows.index)} transitions; "
+              f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
+    if args.resume and not args.eval_only:  # resume: the weights, the optimiser and the random states
         state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
         step = state["step"]
-        if not args.eval_only:  # a weights-only checkpoint has no optimiser or generator states
-            opt.load_state_dict(state["opt"])
-            rng.bit_generator.state = state["rng"]["numpy"]
-            torch.set_rng_state(state["rng"]["torch"])
-            random.setstate(state["rng"]["python"])
+        rng.bit_generator.state = state["rng"]["numpy"]
+        torch.set_rng_state(state["rng"]["torch"])
+        random.setstate(state["rng"]["python"])
 
     dataset = args.dataset.replace("/", "_")
     run_dir = args.run_dir or f"runs/splt__{dataset}__{args.seed}__{int(time.time())}"
@@ -608,8 +618,6 @@ def main(args):
     log = csv.DictWriter(csv_file, fields)
     if csv_file.tell() == 0:
         log.writeheader()
-    print(f"{len(windows.episodes)} episodes, {len(windows.index)} transitions; "
-          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
 
     model.train()
     start, step0, totals, row = time.time(), step, [], {}

@@ -553,13 +553,14 @@ def to_env_action(bins, disc, dims, space):
     return np.clip(disc.decode(bins, dims=dims), space.low, space.high).astype(space.dtype)
 
 
-def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
+def evaluate(planner, env_id, args, obs_dim, goal_dims=None, every=30.0):
     """Returns per-episode returns and successes, and the number of env steps. CarFollowing-v0
     follows the planners' protocol (episode i seeded with i, the lead stops iff i is even); other
-    envs are seeded 10_000 + i."""
+    envs are seeded 10_000 + i. A progress line at least every `every` seconds."""
     env = envs.make_env(env_id)
     space, dims = env.action_space, list(range(obs_dim, obs_dim + planner.act_dim))
     returns, successes, n_steps, length = [], [], 0, episode_length(env)
+    start = last = time.time()
     for i in range(args.eval_episodes):
         if env_id == "CarFollowing-v0":
             obs, info = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
@@ -581,6 +582,10 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None):
             total, done, n_steps, t = total + reward, terminated or truncated, n_steps + 1, t + 1
         returns.append(total)
         successes.append(float(info.get("success", False)))
+        if time.time() - last >= every and i + 1 < args.eval_episodes:  # never silent for long
+            last, left = time.time(), (time.time() - start) / (i + 1) * (args.eval_episodes - i - 1)
+            print(f"evaluation: {i + 1}/{args.eval_episodes} episodes | return {np.mean(returns):.2f} | "
+                  f"about {left / 60:.1f} min left", flush=True)
     return returns, successes, n_steps
 
 

@@ -345,3 +345,15 @@ def test_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
     args = splt.Args(lr=1.0, warmup=4, train_steps=8)
     assert [splt.learning_rate(k, args) for k in range(4)] == [0.25, 0.5, 0.75, 1.0]
     assert splt.learning_rate(6, args) == pytest.approx(0.55) and splt.learning_rate(8, args) == pytest.approx(0.1)
+
+
+def test_a_long_evaluation_says_how_far_it_is(capsys):
+    # with the interval at 0 every episode but the last prints: episodes done, the running return and crash rate,
+    # the time left; the protocol's own returns are what the lines average
+    model, windows, args = _model()
+    returns, crashed, _ = splt.evaluate(splt.Planner(model, args, envs.CarFollowing().action_space),
+                                        "CarFollowing-v0", episodes=3, every=0.0)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluation:")]
+    assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
+    assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and f"crash rate {np.mean(crashed[:2]):.2f}" in lines[1]
+    assert all("min left" in line for line in lines)

@@ -456,3 +456,19 @@ def test_the_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
     assert [tt.learning_rate(k, args) for k in range(4)] == [0.25, 0.5, 0.75, 1.0]
     assert tt.learning_rate(4, args) == pytest.approx(1.0) and tt.learning_rate(6, args) == pytest.approx(0.55)
     assert tt.learning_rate(8, args) == pytest.approx(0.1) and tt.learning_rate(100, args) == pytest.approx(0.1)
+
+
+def test_a_long_evaluation_says_how_far_it_is(capsys):
+    # with the interval at 0 every episode but the last prints: episodes done, the running return, the time left
+    data = tt.envs.car_following_dataset(1000, seed=0)
+    episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
+    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    args = tt.Args(**{**TINY, "horizon": 1, "context": 1, "beam_width": 1, "n_expand": 1, "n_bins": 16,
+                      "eval_episodes": 3})
+    torch.manual_seed(0)
+    model = tt.GPT(7, 16, 5 * 7, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
+    returns, _, _ = tt.evaluate(tt.Planner(model, disc, args, obs_dim=4, act_dim=1, device="cpu"), "CarFollowing-v0",
+                                args, obs_dim=4, every=0.0)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluation:")]
+    assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
+    assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and all("min left" in line for line in lines)
