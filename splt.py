@@ -404,6 +404,7 @@ class Windows:
 
 def batch_loss(model, batch, valid, args):
     obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    # the targets z-scored with the data's statistics, the units the heads predict in
     targets = {"action": act_n, "diff": (batch["diff"] - model.diff_mean) / model.diff_std,
                "reward": (batch["reward"] - model.reward_mean) / model.reward_std,
                "value": (batch["value"] - model.value_mean) / model.value_std}
@@ -521,15 +522,18 @@ def evaluate(planner, env_id, episodes, every=30.0):
     """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the
     planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
     seeded 10_000 + i. A progress line at least every `every` seconds."""
-    steps, length, clock = [0], episode_length(envs.make_env(env_id)), [time.time()] * 2
+    steps, length = [0], episode_length(envs.make_env(env_id))
+    start = last = time.time()
 
     def policy(obs):
         steps[0] += 1
         return planner(obs, None if length is None else length - len(planner.history))
 
     def report(returns, crashed):  # episodes done, the running return and crash rate, the time left
-        if time.time() - clock[1] >= every and len(returns) < episodes:
-            clock[1], left = time.time(), (time.time() - clock[0]) / len(returns) * (episodes - len(returns))
+        nonlocal last
+        if time.time() - last >= every and len(returns) < episodes:
+            last = time.time()
+            left = (last - start) / len(returns) * (episodes - len(returns))
             print(f"evaluation: {len(returns)}/{episodes} episodes | return {np.mean(returns):.2f} | crash rate "
                   f"{np.mean(crashed):.2f} | about {left / 60:.1f} min left", flush=True)
 

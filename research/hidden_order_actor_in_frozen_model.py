@@ -6,8 +6,7 @@
 CHECKPOINT: a `dreamer.py` run on HiddenOrderBalls-v0 with the full view (its world model and its replay; the
 labels are read off full-grid frames), e.g. the one that `python dreamer.py --num-balls 1 --view full
 --reward-windows 0 --total-steps 10000 --eval-every 2500 --eval-episodes 50 --actor-entropy 3e-3
---run-dir runs/balls1` writes (the run behind the entropy choice also passed the `--return-norm` that
-dreamer.py has since dropped). First, an MLP of the actor's size is trained by supervised learning on
+--run-dir runs/balls1` writes. First, an MLP of the actor's size is trained by supervised learning on
 the model's features of replay states to pick a move towards ball 0 (agent and ball read off the frame): its
 held-out accuracy says whether the features carry what the actor needs. Then a fresh actor and critic (with the
 behaviour flags given here, the rest from the checkpoint) are trained only in imagination from the replay's

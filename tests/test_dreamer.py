@@ -595,11 +595,12 @@ def test_eval_only_evaluates_a_checkpoint_and_its_weights_alone(tmp_path, capsys
     free = dreamer.RESUMABLE
     assert {k: adopted[k] for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
     assert os.path.isfile(os.path.join(args.run_dir, "eval.json"))
-    weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds: the agent's weights and the args
+    weights_only = str(tmp_path / "weights.pt")  # what checkpoints/ holds: weights, args and counters
     state = torch.load(ckpt, weights_only=True)
-    torch.save({"agent": state["agent"], "args": state["args"]}, weights_only)
-    again = dreamer.main(_tiny_main_args(tmp_path / "weights", resume=weights_only, eval_only=True))
-    assert again["step"] == 0 and np.isfinite(again["eval_return"])  # no counters: evaluated as step 0
+    torch.save({"agent": state["agent"], "args": state["args"], "counters": state["counters"]}, weights_only)
+    again = dreamer.main(_tiny_main_args(tmp_path / "weights", resume=weights_only, eval_only=True, eval_episodes=2,
+                                         total_steps=300))
+    assert (again["step"], again["eval_return"]) == (240, first["eval_return"])  # the same model, the same episodes
     argv = ["--resume", ckpt, "--eval-only", "--deter", "64"]
     with pytest.raises(SystemExit):
         dreamer.parse_args(argv)

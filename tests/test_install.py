@@ -18,7 +18,7 @@ sys.meta_path.insert(0, Hidden())
 '''
 
 
-def _run(tmp_path, code):
+def _run(code):
     done = subprocess.run([sys.executable, "-c", HIDE + code], cwd=ROOT, capture_output=True, text=True, timeout=240,
                           env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert done.returncode == 0, done.stderr[-2000:]
@@ -26,7 +26,7 @@ def _run(tmp_path, code):
 
 
 def test_dreamer_runs_without_the_optional_packages(tmp_path):
-    out = _run(tmp_path, f'''
+    out = _run(f'''
 import dreamer
 result = dreamer.main(dreamer.Args(env_id="CartPole-v1", deter=32, hidden=32, stoch=4, classes=4, batch_size=4,
                                    seq_len=8, horizon=5, total_steps=160, prefill=60, pretrain=2, train_every=10,
@@ -38,7 +38,7 @@ assert result["eval_return"] > 0
 
 
 def test_splt_runs_without_the_optional_packages(tmp_path):
-    out = _run(tmp_path, f'''
+    out = _run(f'''
 import splt
 result = splt.main(splt.Args(dataset_steps=600, train_steps=20, batch_size=8, log_every=10, checkpoint_every=10,
                              eval_episodes=1, n_layer=1, n_embd=16, n_head=2, run_dir={str(tmp_path / "s")!r}))

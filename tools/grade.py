@@ -10,7 +10,8 @@ stay the reference ones, and the tests that grade it run there, never the studen
 function are the exercise's tests that fail when that function alone is blanked, found first on the reference.
 
 A submission that does not parse, lacks a function, raises, or loops forever (`--time-limit` seconds per test)
-loses that function's marks and nothing else. Prints a table (student, function, passed / total, the first
+loses that function's marks and nothing else (the per-test limit needs a Unix signal; on Windows only the
+whole run is limited). Prints a table (student, function, passed / total, the first
 failure's message) and writes it as CSV (`--csv`, default runs/grades/NAME.csv).
 """
 
@@ -47,6 +48,9 @@ def pytest_runtest_call(item):
     def stop(signum, frame):
         timed_out.append(item.name)
         raise TimeoutError(f"the test ran past {limit} s (an endless loop?)")
+    if not hasattr(signal, "setitimer"):  # Windows: no per-test limit, only the whole run's
+        yield
+        return
     signal.signal(signal.SIGALRM, stop)
     signal.setitimer(signal.ITIMER_REAL, limit)
     try:
@@ -82,7 +86,8 @@ def run_tests(folder, test_file, tests, time_limit):
            f"--junitxml={report}", *([test_file] if isinstance(tests, str) else []), *selection]
     env = dict(os.environ, GRADE_TIME_LIMIT=str(time_limit), PYTHONPATH=folder, OMP_NUM_THREADS="1")
     try:
-        subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=60 + 2 * time_limit * 50)
+        subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True,
+                       timeout=60 + 100 * time_limit)  # a backstop: the plugin stops each test first
     except subprocess.TimeoutExpired:
         return {t: "the run did not finish" for t in (tests if not isinstance(tests, str) else [])}
     if not os.path.isfile(report):
@@ -126,9 +131,13 @@ def grade_one(work, files, exercise, path, tests, time_limit, pool):
     try:
         source = open(source_path).read()
         ast.parse(source)
-    except (OSError, SyntaxError, ValueError) as e:
-        return [(student, name, 0, len(tests[name]), f"the submission does not parse: {type(e).__name__}: {e}")
-                for name in functions]
+        problem = None
+    except OSError as e:
+        problem = f"no readable {script} in the submission: {type(e).__name__}"
+    except (SyntaxError, ValueError) as e:
+        problem = f"the submission does not parse: {type(e).__name__}: {e}"
+    if problem:
+        return [(student, name, 0, len(tests[name]), problem) for name in functions]
     runs = {name: pool.submit(run_tests, graded_copy(work, files, script, replaced(reference, source, name)),
                               test_file, tests[name], time_limit)
             for name in functions if function_lines(source, name) is not None}
