@@ -354,7 +354,8 @@ class Dreamer(nn.Module):
         self.opts[name].step()
 
     def world_model_loss(self, batch):
-        """Negative ELBO of a (B, T) window. Returns (loss, metrics, posterior states)."""
+        """Negative ELBO of a (B, T) window: `batch` holds obs, prev_action, reward, cont and
+        is_first, as Replay.sample gives them. Returns (loss, metrics, posterior states)."""
         args, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
@@ -428,19 +429,19 @@ class Dreamer(nn.Module):
         self.updates += 1
         return metrics
 
-    def initial_state(self, device):
-        """The acting state (h, z, a_{t-1}) before an episode's first observation."""
-        h, z = self.wm.rssm.initial(1, device)
-        return h, z, torch.zeros(1, self.act_dim, device=device)
+    def initial_state(self, device, n=1):
+        """The acting state (h, z, a_{t-1}) of n episodes before their first observation."""
+        h, z = self.wm.rssm.initial(n, device)
+        return h, z, torch.zeros(n, self.act_dim, device=device)
 
     def with_action(self, state, action):
-        """The acting state after executing `action` (1, A) instead of the chosen one."""
+        """The acting state after executing `action` (n, A) instead of the chosen one."""
         return (*state[:2], action)
 
     @torch.no_grad()
     def act(self, obs, state, explore):
-        """Update the belief with a real observation (1, ...) and choose an action (1, A) in [-1, 1]
-        or one-hot. Returns the action and the state (h_t, z_t, a_t)."""
+        """Update the belief with real observations (n, ...) and choose actions (n, A) in [-1, 1]
+        or one-hot. Returns the actions and the state (h_t, z_t, a_t)."""
         h, z, prev_action = state
         h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
         feat = torch.cat([h, z], -1)
@@ -490,17 +491,17 @@ class Replay:
 
 
 def to_env_action(action, space):
-    """Agent action (one-hot, or in [-1, 1]) -> the env's action."""
-    action = action.squeeze(0).cpu().numpy()
+    """Agent action (A,) or (1, A) (one-hot, or in [-1, 1]) -> the env's action."""
+    action = action.reshape(-1).cpu().numpy()
     if isinstance(space, gym.spaces.Discrete):
-        return int(action.argmax())
+        return int(action.argmax()) + int(space.start)
     return (space.low + (action + 1) / 2 * (space.high - space.low)).astype(space.dtype)
 
 
 def from_env_action(action, space):
     """The env's action -> the agent's encoding (for the random prefill)."""
     if isinstance(space, gym.spaces.Discrete):
-        return np.eye(space.n, dtype=np.float32)[int(action)]
+        return np.eye(space.n, dtype=np.float32)[int(action) - int(space.start)]
     return (2 * (action - space.low) / (space.high - space.low) - 1).astype(np.float32)
 
 
@@ -514,23 +515,49 @@ def env_kwargs(args):
     return {"num_balls": args.num_balls, "view": args.view} if balls else {}
 
 
-def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
-    one). Seeded on its own, torch's generator restored after: evaluating never changes training."""
-    # a generator of its own: evaluating never moves the training draws
+def make_env(args, seed=None):
+    """The env of --env-id as the agent takes it: vector or image observations (an image channel-last
+    or in [0, 1] becomes channels-first uint8), Discrete or bounded 1-D Box actions; others refused."""
+    env = envs.make_env(args.env_id, seed=seed, **env_kwargs(args))
+    obs, act, name = env.observation_space, env.action_space, f"--env-id {args.env_id}"
+    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) in (1, 3), f"{name}: observation "
+            f"space {obs} is not a vector or image Box; flatten it (gymnasium.wrappers.FlattenObservation)")
+    discrete, box = isinstance(act, gym.spaces.Discrete), isinstance(act, gym.spaces.Box)
+    require(discrete or box and len(act.shape) == 1 and np.isfinite(np.r_[act.low, act.high]).all(),
+            f"{name}: action space {act} is not Discrete or a bounded 1-D Box; flatten it, or bound it "
+            "(gymnasium.wrappers.ClipAction, RescaleAction)")
+    if len(obs.shape) == 3 and (obs.dtype != np.uint8 or obs.shape[0] not in (1, 3, 4)):
+        last = obs.shape[0] not in (1, 3, 4)  # channel-last (H, W, C)
+        scale = 255.0 if obs.dtype != np.uint8 and obs.high.max() <= 1 else 1.0  # floats in [0, 1]
+        shape = (obs.shape[2], *obs.shape[:2]) if last else obs.shape
+        image = gym.spaces.Box(0, 255, shape, np.uint8)
+        env = gym.wrappers.TransformObservation(env, lambda o: np.clip(np.round(
+            (o.transpose(2, 0, 1) if last else o) * scale), 0, 255).astype(np.uint8), image)
+    return env
+
+
+def evaluate(agent, eval_envs, episodes, device, seed):
+    """Mode actions; the episodes run in batches of len(eval_envs) env copies, one `act` per step (the
+    rows of ended episodes are computed and ignored). Returns mean return and success rate (NaN for envs
+    without info['success']). Its own seed, torch's generator restored: training never changes."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         returns, successes = [], []
-        for i in range(episodes):
-            obs, info = env.reset(seed=seed + i)
-            state, total, done = agent.initial_state(device), 0.0, False
-            while not done:
-                x = torch.as_tensor(as_obs(obs), device=device)[None]
+        for first in range(0, episodes, len(eval_envs)):
+            batch = eval_envs[:episodes - first]
+            obs = [env.reset(seed=seed + first + i)[0] for i, env in enumerate(batch)]
+            total, done = [0.0] * len(batch), [False] * len(batch)
+            state = agent.initial_state(device, len(batch))
+            while not all(done):
+                x = torch.as_tensor(np.stack([as_obs(o) for o in obs]), device=device)
                 action, state = agent.act(x, state, explore=False)
-                obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-                total, done = total + r, terminated or truncated
-            returns.append(total)
-            successes.append(float(info["success"]) if "success" in info else float("nan"))
+                for i, env in enumerate(batch):
+                    if not done[i]:
+                        step = env.step(to_env_action(action[i], env.action_space))
+                        obs[i], r, terminated, truncated, info = step
+                        total[i], done[i] = total[i] + r, terminated or truncated
+                        successes += [float(info.get("success", np.nan))] if done[i] else []
+            returns += total
         return float(np.mean(returns)), float(np.mean(successes))
 
 
@@ -607,8 +634,8 @@ def main(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     # the env (seeded with its action space) and a separate env for evaluation episodes
-    env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
-    eval_env = envs.make_env(args.env_id, **env_kwargs(args))
+    env = make_env(args, seed=args.seed)
+    eval_envs = [make_env(args) for _ in range(min(args.eval_episodes, 50))]
     space = env.action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     act_dim = space.n if discrete else int(np.prod(space.shape))
@@ -625,7 +652,7 @@ def main(args):
         state = torch.load(args.resume, map_location=device, weights_only=True)
         agent.load_state_dict(state["agent"])
         step = state.get("counters", {}).get("step", 0)
-        ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
+        ret, success = evaluate(agent.eval(), eval_envs, args.eval_episodes, device, 10_000 + step)
         out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes,
                    run_dir=run_dir)
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
@@ -683,7 +710,7 @@ def main(args):
         wall = wall0 + time.time() - start
         # evaluate with the mode action, on the eval env and its own seeds
         if step % args.eval_every == 0 or step == args.total_steps:
-            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device,
+            eval_return, eval_success = evaluate(agent, eval_envs, args.eval_episodes, device,
                                                  10_000 + step)
             pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
             writer.add_scalar("charts/eval_return", eval_return, step)
@@ -755,10 +782,11 @@ def validate(args):
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
-    require(args.env_id in gym.registry, f"--env-id: unknown id {args.env_id!r}; try HiddenOrderBalls-v0, "
-            f"InvertedPendulum-v5 or Pendulum-v1")
+    require(":" in args.env_id or args.env_id in gym.registry, f"--env-id: unknown id "
+            f"{args.env_id!r}; try HiddenOrderBalls-v0, InvertedPendulum-v5, Pendulum-v1 or module:id")
     require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),
             f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    make_env(args)  # its observation and action spaces
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:

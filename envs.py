@@ -11,6 +11,7 @@ Offline data is the D4RL dictionary (``observations``, ``actions``, ``rewards``,
 policies: ``hidden_order_expert`` (with or without memory) and ``idm_action``.
 """
 
+import importlib.util
 import os
 from collections import deque
 
@@ -32,7 +33,7 @@ def _checked(action, space):
     """`action` as the env takes it (an int, or a float array clipped by at most 1e-6), or a ValueError."""
     if isinstance(space, spaces.Discrete):
         a = np.asarray(action)
-        ok = a.shape == () and np.issubdtype(a.dtype, np.integer) and 0 <= int(a) < space.n
+        ok = a.shape == () and np.issubdtype(a.dtype, np.integer) and space.contains(int(a))  # start too
     else:
         a = np.asarray(action, dtype=np.float64)
         near = np.clip(a, space.low, space.high) if a.shape == space.shape else a
@@ -62,10 +63,9 @@ class HiddenOrderBalls(gym.Env):
 
     def __init__(self, size=8, num_balls=4, max_steps=100, view="full", cell_px=2, render_mode=None):
         _require(1 <= num_balls <= len(BALL_COLOURS), f"num_balls must be in 1..{len(BALL_COLOURS)}, got {num_balls}")
-        _require(size >= 2, f"size must be at least 2, got {size}")
-        _require(max_steps >= 1, f"max_steps must be at least 1, got {max_steps}")
+        _require(size >= 2 and max_steps >= 1 and cell_px >= 1, "size must be at least 2, max_steps and cell_px at "
+                 f"least 1, got {size}, {max_steps}, {cell_px}")
         _require(view in ("full", "egocentric"), f"view must be 'full' or 'egocentric', got {view!r}")
-        _require(cell_px >= 1, f"cell_px must be at least 1, got {cell_px}")
         _require(render_mode in (None, "rgb_array"), f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.size, self.num_balls, self.max_steps, self.view, self.cell_px = size, num_balls, max_steps, view, cell_px
         self.render_mode, self.start_cell = render_mode, (size - 1, size // 2)
@@ -285,10 +285,7 @@ def car_following_dataset(num_steps=100_000, seed=0, headway=None):
 
 def car_following_protocol(policy, num_episodes=100, report=None):
     """The planners' protocol: episode i is seeded with i, its lead stops iff i is even; (returns, crashed).
-
-    `policy(obs) -> action` may have a `reset()` method, called before each episode; `report(returns, crashed)`,
-    when given, is called after each with the lists so far.
-    """
+    `policy(obs) -> action` may have a `reset()` called before each episode; `report(returns, crashed)` after each."""
     env, returns, crashed = CarFollowing(), [], []
     for i in range(num_episodes):
         obs, _ = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
@@ -329,8 +326,7 @@ class FourRooms(gym.Env):
         self.max_steps = max_steps
         self.walls = np.array([[ch == "#" for ch in row] for row in FOUR_ROOMS_LAYOUT])
         self.free_cells = [tuple(int(i) for i in rc) for rc in np.argwhere(~self.walls)]
-        self.observation_space = spaces.Box(0.0, 10.0, (4,), np.float32)
-        self.action_space = spaces.Discrete(4)
+        self.observation_space, self.action_space = spaces.Box(0.0, 10.0, (4,), np.float32), spaces.Discrete(4)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -353,9 +349,8 @@ class FourRooms(gym.Env):
 
     def distances_to(self, goal):
         """Breadth-first-search distance of every free cell to `goal` (walls: -1)."""
-        dist = np.full(self.walls.shape, -1)
+        dist, queue = np.full(self.walls.shape, -1), deque([goal])
         dist[goal] = 0
-        queue = deque([goal])
         while queue:
             r, c = queue.popleft()
             for dr, dc in MOVES:
@@ -418,10 +413,11 @@ def collect_dataset(env, policy, num_steps, seed=0):
 def _validated(data, where):
     """Check the D4RL keys, lengths and values; float arrays become float32, end flags bool."""
     out = {}
-    for k in DATASET_KEYS:
-        _require(k in data, f"{where}: missing key {k!r} (need {', '.join(DATASET_KEYS)})")
+    for k in [k for k in DATASET_KEYS if k != "next_observations" or k in data]:  # D4RL may leave it out
+        _require(k in data, f"{where}: missing key {k!r} (need {', '.join(DATASET_KEYS)}; next_observations optional)")
         v = np.asarray(data[k])
         v = v.reshape(-1) if k in FLAT_KEYS and v.ndim == 2 and v.shape[1] == 1 else v  # D4RL writes some as (N, 1)
+        v = v.reshape(-1, 1) if k.endswith("observations") and v.ndim == 1 else v  # one number per row: (N, 1)
         _require(k not in FLAT_KEYS or v.ndim == 1, f"{where}: {k!r} must have shape (N,) or (N, 1), got {v.shape}")
         _require(v.dtype.kind in "biuf", f"{where}: {k!r} is not numeric (dtype {v.dtype})")
         _require(v.ndim > 0 and len(v) == len(data["observations"]),
@@ -455,7 +451,7 @@ def split_episodes(data):
     """One dictionary per episode, cut after every terminal or timeout (an unfinished tail included)."""
     ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
     bounds = np.unique([0, *ends.tolist(), len(data["terminals"])]).tolist()
-    return [{k: data[k][a:b] for k in DATASET_KEYS} for a, b in zip(bounds[:-1], bounds[1:])]
+    return [{k: v[a:b] for k, v in data.items()} for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def load_minari(dataset_id):
@@ -471,8 +467,8 @@ def load_minari(dataset_id):
                          f"download {dataset_id}` (into $MINARI_DATASETS_PATH, default ~/.minari/datasets)") from e
     rows = {k: [] for k in DATASET_KEYS}
     for ep in dataset.iterate_episodes():
-        _require(isinstance(ep.observations, np.ndarray),
-                 f"Minari dataset {dataset_id!r} has dict or tuple observations; only arrays supported")
+        _require(isinstance(ep.observations, np.ndarray), f"Minari dataset {dataset_id!r} has dict or tuple "
+                 "observations, which are not supported: flatten them (gymnasium.wrappers.FlattenObservation)")
         for k, v in zip(DATASET_KEYS, (ep.observations[:-1], ep.actions, ep.rewards, ep.observations[1:],
                                        ep.terminations, ep.truncations)):
             rows[k].append(np.asarray(v))
@@ -482,7 +478,11 @@ def load_minari(dataset_id):
 # -------------------- make_env --------------------------------------------------------------------
 def make_env(env_id, seed=None, **kwargs):
     """A project env or any registered Gymnasium env; with a seed, reset and its action space seeded."""
-    _require(env_id in gym.registry, f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} "
+    module, _, name = env_id.rpartition(":")  # Gymnasium's "module:id": importing the module registers the id
+    _require(not module or importlib.util.find_spec(module), f"environment id {env_id!r}: no module {module!r} found")
+    if module:
+        importlib.import_module(module)
+    _require(name in gym.registry, f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} "
              f"or a registered Gymnasium id such as InvertedPendulum-v5, Hopper-v5, Pendulum-v1")
     env = gym.make(env_id, **kwargs)
     if env_id not in PROJECT_ENV_IDS:  # the project's envs check their own actions; Gymnasium's often don't

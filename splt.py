@@ -24,6 +24,8 @@ Deviations from the paper and the reference code (one line each; the reasons on 
  - The decoder heads have no per-token-type layer; the world heads are one Linear.
  - Planning sees 5 past transitions and the current state, windows of 10 (reference: 4, windows of 9).
  - The state loss includes an episode's last step (masked in the reference).
+ - No dropout after the attention projection (the reference's attention.py has one).
+ - Latent bits' embeddings from N(0, 0.02), combining Linears too (reference: N(0, 1), default).
 """
 
 import argparse
@@ -590,6 +592,10 @@ def main(args):
         env_id = "CarFollowing-v0" if args.dataset == "car_following" else args.env_id
     else:  # the data, its windows and the model whose buffers hold the data's statistics
         data, env_id = load_data(args)
+        if not env_id:  # said now, not after training
+            print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
+                  "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID",
+                  flush=True)
         windows = Windows(data, args.gamma, args.window)
         obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
         model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
@@ -712,26 +718,52 @@ def validate(args):
     for name, allowed in CHOICES.items():
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume),
+            f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
+        check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
     require(args.dataset == "car_following" or from_file,
             f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
     if args.env_id:  # found now, not after training
-        require(args.env_id in gym.registry, f"--env-id: unknown environment id {args.env_id!r}")
+        require(":" in args.env_id or args.env_id in gym.registry,
+                f"--env-id: unknown environment id {args.env_id!r}")
         space = envs.make_env(args.env_id).action_space
         require(isinstance(space, gym.spaces.Box), f"--env-id: SPLT plans continuous actions; {args.env_id} "
                 f"has a {type(space).__name__} action space")
     require(args.dataset != "car_following" or args.env_id in ("", "CarFollowing-v0"),
             "--env-id: the built-in dataset car_following is evaluated in its own env, CarFollowing-v0; "
             "--env-id is for PATH.npz or minari:ID")
-    if os.path.isfile(args.dataset):
-        try:
-            envs.load_dataset(args.dataset)
-        except ValueError as e:  # the file's own problem, named by load_dataset
+    if from_file and not args.eval_only:  # --eval-only builds the model from the checkpoint alone
+        try:  # the file's own problems, named by envs, then its fit to the env
+            data = load_data(args)[0]
+        except ValueError as e:
             raise ValueError(f"--dataset: {e}") from None
-    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
-    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
+        require("next_observations" in data, f"--dataset {args.dataset}: SPLT's world model predicts "
+                "s_{t+1} - s_t, so the dataset needs next_observations")
+        if args.env_id:
+            check_fit(data, args.env_id)
+
+def check_fit(data, env_id):
+    """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""
+    env = envs.make_env(env_id)
+    obs, act, name = env.observation_space, env.action_space, f"--env-id {env_id}"
+    rows, actions = data["observations"].shape[1:], data["actions"].reshape(len(data["actions"]), -1)
+    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1, f"{name}: observation space "
+            f"{obs} is not a vector Box; flatten it (gymnasium.wrappers.FlattenObservation)")
+    require(rows == obs.shape, f"--dataset: observations of shape {rows} do not fit {name}, whose "
+            f"observations have shape {obs.shape}")
+    if isinstance(act, gym.spaces.Discrete):  # one integer per row, each a value of the space
+        values = set(actions[:, 0].tolist())
+        ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
+    else:  # floats inside the bounds, give or take a tenth of the range (the data's noise)
+        slack = 0.1 * (act.high - act.low) if isinstance(act, gym.spaces.Box) else 0
+        ok = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and \
+            actions.dtype.kind == "f" and bool(np.all((actions >= act.low - slack) &
+                                                      (actions <= act.high + slack)))
+    require(ok, f"--dataset: actions of shape {actions.shape[1:]} ({actions.dtype}, "
+            f"{actions.min():.3g} to {actions.max():.3g}) do not fit {name}'s action space {act}")
 
 
 RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
@@ -747,6 +779,7 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
+    free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
     if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
         default = dataclasses.asdict(Args())
         now.update({k: v for k, v in saved.items()

@@ -30,8 +30,8 @@ Deviations from the paper and the reference code (one line each; the reasons on 
  - The model's input is not cropped while planning (reference: 79 tokens on Hopper at H = 15).
  - In imitation the value placeholder (bin 0) predicts the next state's first token (plan: argmax).
  - Goal tokens have learned positions and attend to each other.
- - No residual dropout after the attention projection; the output heads keep PyTorch's init.
- - The learning rate decays with updates (reference: with tokens seen).
+ - No residual dropout after attention; heads from N(0, 0.02) (reference: kaiming-uniform).
+ - The learning rate decays with updates, stays at 10% (reference: by tokens, climbs back).
  - No `k_act` top-k for action tokens (the cdf cut only); np.quantile edges (reference: a strided sort).
 """
 
@@ -261,15 +261,22 @@ class Discretizer:
     the data; uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped);
     decode(bin) -> midpoint."""
 
-    def __init__(self, data, n_bins, strategy="quantile"):
+    def __init__(self, data, n_bins, strategy="quantile", extra=None, integer=()):
+        """`extra` (rows x k): more values for the first k dims only (goal cells, binned with the
+        state dims); `integer`: dims of integers (a Discrete action), a bin per value from the least."""
         data = np.asarray(data, np.float64)
+        k = 0 if extra is None else extra.shape[1]
+        columns = [np.concatenate([data[:, d], extra[:, d]]) if d < k else data[:, d]
+                   for d in range(data.shape[1])]
         if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max too)
-            edges = np.quantile(data, np.linspace(0, 1, n_bins + 1), axis=0)
+            edges = np.stack([np.quantile(c, np.linspace(0, 1, n_bins + 1)) for c in columns])
         elif strategy == "uniform":
-            edges = np.linspace(data.min(0), data.max(0), n_bins + 1)
+            edges = np.stack([np.linspace(c.min(), c.max(), n_bins + 1) for c in columns])
         else:
             raise ValueError(f"strategy must be 'quantile' or 'uniform', got {strategy!r}")
-        self.edges, self.n_bins = edges.T.copy(), n_bins  # (dims, n_bins + 1)
+        for d in integer:  # bin k holds the value min + k: a rare action never shares a bin
+            edges[d] = columns[d].min() - 0.5 + np.arange(n_bins + 1)
+        self.edges, self.n_bins = edges, n_bins  # (dims, n_bins + 1)
         self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
 
     def encode(self, x, dims=None):
@@ -548,8 +555,9 @@ def batch_loss(model, bins, mask, goals, weights):
 
 
 def to_env_action(bins, disc, dims, space):
-    if hasattr(space, "n"):  # a discrete action: the bin's left edge is the integer itself
-        return int(np.clip(np.round(disc.edges[dims[0]][bins[0]]), 0, space.n - 1))
+    if hasattr(space, "n"):  # a discrete action: the bin's midpoint is the action value itself
+        value = np.round(disc.centers[dims[0]][bins[0]])
+        return int(np.clip(value, space.start, space.start + space.n - 1))
     return np.clip(disc.decode(bins, dims=dims), space.low, space.high).astype(space.dtype)
 
 
@@ -581,7 +589,7 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None, every=30.0):
             context.append(planner.context_entry(state, action, reward))
             total, done, n_steps, t = total + reward, terminated or truncated, n_steps + 1, t + 1
         returns.append(total)
-        successes.append(float(info.get("success", False)))
+        successes.append(float(info["success"]) if "success" in info else float("nan"))  # NaN: none
         if time.time() - last >= every and i + 1 < args.eval_episodes:  # never silent for long
             last, left = time.time(), (time.time() - start) / (i + 1) * (args.eval_episodes - i - 1)
             print(f"evaluation: {i + 1}/{args.eval_episodes} episodes | return {np.mean(returns):.2f} | "
@@ -608,6 +616,9 @@ def main(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     data, env_id = load_data(args)
+    if not env_id:  # said now, not after training
+        print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
+              "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID", flush=True)
     goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None  # --task goal is FourRooms-only
     episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
     obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
@@ -616,11 +627,11 @@ def main(args):
     if length * D > args.max_tokens:
         raise ValueError(f"--context + --horizon = {length} transitions of {D} tokens exceed "
                          f"--max-tokens {args.max_tokens}")
-    goal_rows = []
-    if goals:  # goal cells are binned with the state dimensions
-        goal_rows = [np.concatenate([np.stack(goals), np.zeros((len(goals), D - 2))], 1)]
-    joined = np.concatenate(episodes + goal_rows)
-    disc = Discretizer(joined, args.n_bins, args.strategy)  # goal cells share the state dims' bins
+    integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
+    require(not integer or np.ptp(data["actions"]) < args.n_bins, f"--n-bins {args.n_bins} is "
+            f"fewer than the dataset's {np.ptp(data['actions']) + 1} action values")
+    goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
+    disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
     windows = Windows(episodes, disc, length, goals)
     trained = length  # --eval-only may plan shorter than the model's windows
     if args.eval_only:
@@ -703,8 +714,9 @@ def main(args):
         log.writerow({"step": step, "eval_return": result["eval_return"],
                       "eval_success": result["eval_success"]})
         writer.add_scalar("charts/eval_return", result["eval_return"], step)
-        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f} "
-              f"| success {result['eval_success']:.2f}", flush=True)
+        shown = "" if np.isnan(result["eval_success"]) else f" | success {result['eval_success']:.2f}"
+        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f}"
+              + shown, flush=True)
     writer.close()
     csv_file.close()
     return result
@@ -742,27 +754,50 @@ def validate(args):
     for name, allowed in CHOICES.items():
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume),
+            f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
+        check_resume(args)
     own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
            "four_rooms": "FourRooms-v0"}  # the built-in datasets and their envs
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
     require(args.dataset in own or from_file, f"--dataset must be one of {', '.join(own)}, minari:ID or an "
             f"existing .npz file, got {args.dataset!r}")
-    require(not args.env_id or args.env_id in gym.registry,  # found now, not after training
+    require(not args.env_id or ":" in args.env_id or args.env_id in gym.registry,  # now, not later
             f"--env-id: unknown environment id {args.env_id!r}")
     require(args.dataset not in own or args.env_id in ("", own.get(args.dataset)),
             f"--env-id: the built-in dataset {args.dataset} is evaluated in its own env, "
             f"{own.get(args.dataset)}; --env-id is for PATH.npz or minari:ID")
     require(args.task != "goal" or args.dataset == "four_rooms",
             "--task goal needs --dataset four_rooms (goals are FourRooms cells)")
-    if os.path.isfile(args.dataset):
-        try:
-            envs.load_dataset(args.dataset)
-        except ValueError as e:  # the file's own problem, named by load_dataset
+    if from_file:
+        try:  # the file's own problems, named by envs, then its fit to the env
+            data = load_data(args)[0]
+        except ValueError as e:
             raise ValueError(f"--dataset: {e}") from None
-    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
-    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
+        if args.env_id:
+            check_fit(data, args.env_id)
+
+def check_fit(data, env_id):
+    """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""
+    env = envs.make_env(env_id)
+    obs, act, name = env.observation_space, env.action_space, f"--env-id {env_id}"
+    rows, actions = data["observations"].shape[1:], data["actions"].reshape(len(data["actions"]), -1)
+    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1, f"{name}: observation space "
+            f"{obs} is not a vector Box; flatten it (gymnasium.wrappers.FlattenObservation)")
+    require(rows == obs.shape, f"--dataset: observations of shape {rows} do not fit {name}, whose "
+            f"observations have shape {obs.shape}")
+    if isinstance(act, gym.spaces.Discrete):  # one integer per row, each a value of the space
+        values = set(actions[:, 0].tolist())
+        ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
+    else:  # floats inside the bounds, give or take a tenth of the range (the data's noise)
+        slack = 0.1 * (act.high - act.low) if isinstance(act, gym.spaces.Box) else 0
+        ok = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and \
+            actions.dtype.kind == "f" and bool(np.all((actions >= act.low - slack) &
+                                                      (actions <= act.high + slack)))
+    require(ok, f"--dataset: actions of shape {actions.shape[1:]} ({actions.dtype}, "
+            f"{actions.min():.3g} to {actions.max():.3g}) do not fit {name}'s action space {act}")
 
 
 RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
@@ -778,6 +813,7 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
                          f"({type(e).__name__})") from None
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
+    free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
     if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
         default = dataclasses.asdict(Args())
         now.update({k: v for k, v in saved.items()

@@ -13,9 +13,9 @@ Implementation details:
  4. Heads on [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation (Bernoulli).
  5. Loss: recon + eta_r reward + eta_c continuation NLL + kl_scale * balanced KL(q(z_t|x_t) || p).
  6. After the world model's step the window's h, keys and values are recomputed without gradient.
- 7. Imagination from K starts (b, t <= T - 1 - H), real history as context, one cached token a step.
+ 7. Imagination from K starts (b, t <= T - 1 - H), their window's history shared, a token a step.
  8. Behaviour learning as in dreamer.py: lambda-returns, REINFORCE, entropy bonus, slow critic.
- 9. Acting keeps the episode's last T - 1 real tokens; sampled actions in training, else the mode.
+ 9. Acting keeps the last T - 1 real tokens and their keys; sampled actions in training, else the mode.
 
 Deviations from the paper and the reference code (one line each; the reasons on the docs page):
  - `--reward-windows 0.5` and HiddenOrderBalls' `--view egocentric`, as in dreamer.py.
@@ -24,7 +24,7 @@ Deviations from the paper and the reference code (one line each; the reasons on 
  - h is the last block's output (reference: all blocks'); learned positions (reference: sinusoidal).
  - Losses averaged over all T steps, step 0 included (reference: steps 1 .. T-1, summed / 15).
  - K starts, each with its own history, 15 steps (reference: one shared start, to the window's end).
- - A key-value cache in imagination (reference: the window recomputed at every imagined step).
+ - Key-value caches in imagination and acting (reference: the window recomputed at every step).
  - As in dreamer.py: entropy bonus 3e-2 with unimix, DreamerV3's return indexing, AdamW's decay.
 """
 
@@ -175,16 +175,40 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
-    def forward(self, x, allowed, past=None):
-        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each (B, nh, S - L, hs)."""
-        B, L, d = x.shape
-        q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
-                   for t in self.qkv(self.ln_1(x)).split(d, 2))
+    def forward(self, x, allowed, past=None, last=False):
+        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each
+        (B, nh, S - L, hs); `last`: the output at the last position only (B, 1, d)."""
+        q, k, v = self.heads(x)
+        if last:
+            q, x, allowed = q[:, :, -1:], x[:, -1:], allowed[..., -1:, :]
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
-        x = x + self.proj(y.transpose(1, 2).reshape(B, L, d))
-        return x + self.mlp(self.ln_2(x)), (k, v)
+        return self.out(x, F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)), (k, v)
+
+    def forward_shared(self, x, shared, shared_ok, past):
+        """One new token per start, x (K, 1, d): attention over the keys and values `shared`
+        (nh, S, hs) where shared_ok (K, 1, 1, S), and over its own earlier tokens past (k, v)
+        (K, nh, i, hs) and itself."""
+        q, k, v = self.heads(x)
+        k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        S = shared[0].shape[1]
+        to_shared = torch.einsum("kqhd,hsd->khqs", q.transpose(1, 2), shared[0])  # (K, nh, 1, S)
+        score = torch.cat([to_shared.masked_fill(~shared_ok, -1e9), q @ k.transpose(2, 3)], 3)
+        score = score / q.shape[-1] ** 0.5  # (K, nh, 1, S + i + 1)
+        w = score.softmax(-1)
+        y = torch.einsum("khqs,hsd->khqd", w[..., :S], shared[1]) + w[..., S:] @ v
+        return self.out(x, y), (k, v)
+
+    def heads(self, x):
+        """Queries, keys and values (B, nh, L, hs) of x (B, L, d)."""
+        B, L, d = x.shape
+        return (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
+                for t in self.qkv(self.ln_1(x)).split(d, 2))
+
+    def out(self, x, y):
+        """The residual stream after attention output y (B, nh, L, hs): projection, then the MLP."""
+        x = x + self.proj(y.transpose(1, 2).reshape(x.shape))
+        return x + self.mlp(self.ln_2(x))
 
 
 class TSSM(nn.Module):
@@ -207,11 +231,18 @@ class TSSM(nn.Module):
         z = F.one_hot(logits.argmax(-1), self.classes).float() if mode else straight_through_sample(logits)
         return z.flatten(-2)
 
-    def transformer(self, tokens, pos, allowed, cache=None):
-        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S). Returns outputs (B, L, d), cache."""
+    def transformer(self, tokens, pos, allowed, cache=None, shared=None, last=False):
+        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: each block's
+        earlier keys and values; shared: each block's keys and values that all B rows may read
+        (Block.forward_shared); `last`: the output at the last position only. Returns outputs
+        (B, L or 1, d) and the cache extended by the tokens."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
-            x, present = block(x, allowed, None if cache is None else cache[i])
+            past = None if cache is None else cache[i]
+            if shared is None:
+                x, present = block(x, allowed, past, last=last and i == len(self.blocks) - 1)
+            else:
+                x, present = block.forward_shared(x, shared[i], allowed, past)
             layers.append(present)
         return self.ln_f(x), layers
 
@@ -360,7 +391,8 @@ class TransDreamer(nn.Module):
         self.opts[name].step()
 
     def world_model_loss(self, batch):
-        """TSSM negative ELBO of a (B, T) window, all steps at once. Returns (loss, metrics, states)."""
+        """TSSM negative ELBO of a (B, T) window, all steps at once: `batch` holds obs, prev_action,
+        reward, cont and is_first, as Replay.sample gives them. Returns (loss, metrics, states)."""
         args, wm = self.args, self.wm
         obs = batch["obs"]
         B, T = obs.shape[:2]
@@ -380,8 +412,9 @@ class TransDreamer(nn.Module):
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
-        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real history and its keys
-        and values in `states` (the first C = T - 1 - H tokens: all a start can see)."""
+        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real
+        history, and the keys and values of each window's first C = T - 1 - H tokens (all that a
+        start can see), which the window's starts share."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -389,7 +422,7 @@ class TransDreamer(nn.Module):
         return {"b": b, "t": t, "z": states["z"][b, t].detach(), "h": states["h"][b, t].detach(),
                 "cont": batch["cont"][b, t], "z_hist": states["z"][b, :C].detach(),
                 "a_hist": batch["prev_action"][b, 1:C + 1], "is_first": batch["is_first"][b, :C + 1],
-                "kv": [(k[b, :, :C].detach(), v[b, :, :C].detach()) for k, v in states["kv"]]}
+                "kv": [(k[:, :, :C].detach(), v[:, :, :C].detach()) for k, v in states["kv"]]}
 
     def imagine(self, start, cache=True):
         """Roll the TSSM forward `horizon` steps from the starts with actor actions, one token per
@@ -397,9 +430,10 @@ class TransDreamer(nn.Module):
 
         Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s +
         1]). Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. With
-        `cache` the keys and values of the context (from `start`) and of earlier imagined tokens are
-        kept; without it the whole sequence is recomputed every step (the reference's way); both
-        give the same states if `start` was computed with the current weights, as update() does.
+        `cache`, each new token reads the windows' keys and values (from `start`, masked to its own
+        window's history) and those of its earlier imagined tokens; without it the whole sequence
+        is recomputed every step (the reference's way). Both give the same states if `start` was
+        computed with the current weights, as update() does.
         Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
         K, C = start["z_hist"].shape[:2]
@@ -407,8 +441,14 @@ class TransDreamer(nn.Module):
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
         same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
         key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # real history
-        layers = start["kv"]  # the context's keys and values
-        if not cache:
+        if cache:  # every window's context keys (nh, B * C, hs); a start reads its own history only
+            B, nh, _, hs = start["kv"][0][0].shape
+            shared = [tuple(x.transpose(0, 1).reshape(nh, B * C, hs) for x in kv) for kv in start["kv"]]
+            own = torch.arange(B, device=dev)[None, :, None] == start["b"][:, None, None]  # (K, B, 1)
+            shared_ok = (own & key_ok[:, None]).reshape(K, 1, 1, B * C)
+            empty = torch.zeros(K, nh, 0, hs, device=dev)
+            layers = [(empty, empty) for _ in tssm.blocks]  # the imagined tokens' keys and values
+        else:
             context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d)
             ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), episode_mask(start["is_first"][:, :C])
         h, z, tokens = start["h"], start["z"], []
@@ -418,13 +458,14 @@ class TransDreamer(nn.Module):
             action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
             logp = dist.log_prob(action)
             tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at t + i
-            new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C),  # imagined queries' keys:
-                                  torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril().expand(K, 1, -1, -1)],
-                                 3)  # the history, then the imagined tokens causally
             new_pos = start["t"][:, None] + torch.arange(i + 1, device=dev)
             if cache:
-                out, layers = tssm.transformer(tokens[-1], new_pos[:, -1:], new_rows[:, :, -1:], layers)
+                out, layers = tssm.transformer(tokens[-1], new_pos[:, -1:], shared_ok, layers,
+                                               shared)
             else:
+                causal = torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril()
+                new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C),  # imagined queries
+                                      causal.expand(K, 1, -1, -1)], 3)
                 top = torch.cat([ctx_mask, torch.zeros(K, 1, C, i + 1, dtype=torch.bool, device=dev)], 3)
                 out, _ = tssm.transformer(torch.cat([context] + tokens, 1), torch.cat([ctx_pos, new_pos], 1),
                                           torch.cat([top, new_rows], 2))
@@ -474,35 +515,44 @@ class TransDreamer(nn.Module):
         self.updates += 1
         return metrics
 
-    def initial_state(self, device):
-        """The acting state: the episode's real [z_s, a_s] so far (1, n, z_dim + A) (none yet)."""
-        return torch.zeros(1, 0, self.wm.tssm.z_dim + self.act_dim, device=device)
+    def initial_state(self, device, n=1):
+        """The acting state of n episodes: their real tokens [z_s, a_s] so far (n, 0, z_dim + A)
+        and the keys and values of all but the last token (None: none yet, or the window moved on)."""
+        return torch.zeros(n, 0, self.wm.tssm.z_dim + self.act_dim, device=device), None
 
     def with_action(self, state, action):
-        """The acting state after executing `action` (1, A) instead of the chosen one."""
-        state = state.clone()
-        state[:, -1, -self.act_dim:] = action
-        return state
+        """The acting state after executing `action` (n, A) instead of the chosen one."""
+        tokens = state[0].clone()
+        tokens[:, -1, -self.act_dim:] = action
+        return tokens, state[1]
 
     @torch.no_grad()
-    def act(self, obs, history, explore):
-        """Observe x_t (1, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens; choose a_t (1, A)
-        and return it with the history extended by [z_t, a_t] (the last T - 1 kept)."""
+    def act(self, obs, state, explore):
+        """Observe x_t (n, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens;
+        choose a_t (n, A) and return it with the state extended by [z_t, a_t] (the last T - 1 kept)."""
         tssm = self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training
-        h = self.history_state(history)
+        h, cache = self.history_state(*state)
         feat = torch.cat([h, z], -1)
         action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
-        return action, torch.cat([history, torch.cat([z, action], -1)[:, None]], 1)[:, -(self.args.seq_len - 1):]
+        tokens = torch.cat([state[0], torch.cat([z, action], -1)[:, None]], 1)
+        if tokens.shape[1] == self.args.seq_len:  # the window moves on: every position changes
+            return action, (tokens[:, 1:], None)
+        return action, (tokens, cache)
 
-    def history_state(self, history):
-        """h after the real tokens `history` (1, n, z_dim + A) at positions 0 .. n-1; 0 for n = 0."""
-        n = history.shape[1]
-        if n == 0:
-            return torch.zeros(1, self.args.deter, device=history.device)
-        causal = torch.ones(n, n, dtype=torch.bool, device=history.device).tril()[None, None]
-        pos = torch.arange(n, device=history.device)[None]
-        return self.wm.tssm.transformer(self.wm.tssm.token(history), pos, causal)[0][:, -1]
+    def history_state(self, tokens, cache=None):
+        """h after the real tokens (n, m, z_dim + A) at positions 0 .. m-1 (0 for m = 0), and their
+        keys and values; `cache` holds those of tokens[:, :-1], so that only the last one is new
+        (None: all are computed)."""
+        n, m = tokens.shape[:2]
+        if m == 0:
+            return torch.zeros(n, self.args.deter, device=tokens.device), None
+        new = tokens if cache is None else tokens[:, -1:]
+        causal = torch.ones(m, m, dtype=torch.bool, device=tokens.device).tril()[-new.shape[1]:]
+        pos = torch.arange(m - new.shape[1], m, device=tokens.device).expand(n, -1)
+        tssm = self.wm.tssm
+        out, cache = tssm.transformer(tssm.token(new), pos, causal[None, None], cache, last=True)
+        return out[:, -1], cache
 
 
 # ------------------------------------------------- data -------------------------------------------
@@ -547,17 +597,17 @@ class Replay:
 
 
 def to_env_action(action, space):
-    """Agent action (one-hot, or in [-1, 1]) -> the env's action."""
-    action = action.squeeze(0).cpu().numpy()
+    """Agent action (A,) or (1, A) (one-hot, or in [-1, 1]) -> the env's action."""
+    action = action.reshape(-1).cpu().numpy()
     if isinstance(space, gym.spaces.Discrete):
-        return int(action.argmax())
+        return int(action.argmax()) + int(space.start)
     return (space.low + (action + 1) / 2 * (space.high - space.low)).astype(space.dtype)
 
 
 def from_env_action(action, space):
     """The env's action -> the agent's encoding (for the random prefill)."""
     if isinstance(space, gym.spaces.Discrete):
-        return np.eye(space.n, dtype=np.float32)[int(action)]
+        return np.eye(space.n, dtype=np.float32)[int(action) - int(space.start)]
     return (2 * (action - space.low) / (space.high - space.low) - 1).astype(np.float32)
 
 
@@ -571,23 +621,49 @@ def env_kwargs(args):
     return {"num_balls": args.num_balls, "view": args.view} if balls else {}
 
 
-def evaluate(agent, env, episodes, device, seed):
-    """Mode actions; returns mean return and success rate (info['success']; NaN for envs without
-    one). Seeded on its own, torch's generator restored after: evaluating never changes training."""
-    # a generator of its own: evaluating never moves the training draws
+def make_env(args, seed=None):
+    """The env of --env-id as the agent takes it: vector or image observations (an image channel-last
+    or in [0, 1] becomes channels-first uint8), Discrete or bounded 1-D Box actions; others refused."""
+    env = envs.make_env(args.env_id, seed=seed, **env_kwargs(args))
+    obs, act, name = env.observation_space, env.action_space, f"--env-id {args.env_id}"
+    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) in (1, 3), f"{name}: observation "
+            f"space {obs} is not a vector or image Box; flatten it (gymnasium.wrappers.FlattenObservation)")
+    discrete, box = isinstance(act, gym.spaces.Discrete), isinstance(act, gym.spaces.Box)
+    require(discrete or box and len(act.shape) == 1 and np.isfinite(np.r_[act.low, act.high]).all(),
+            f"{name}: action space {act} is not Discrete or a bounded 1-D Box; flatten it, or bound it "
+            "(gymnasium.wrappers.ClipAction, RescaleAction)")
+    if len(obs.shape) == 3 and (obs.dtype != np.uint8 or obs.shape[0] not in (1, 3, 4)):
+        last = obs.shape[0] not in (1, 3, 4)  # channel-last (H, W, C)
+        scale = 255.0 if obs.dtype != np.uint8 and obs.high.max() <= 1 else 1.0  # floats in [0, 1]
+        shape = (obs.shape[2], *obs.shape[:2]) if last else obs.shape
+        image = gym.spaces.Box(0, 255, shape, np.uint8)
+        env = gym.wrappers.TransformObservation(env, lambda o: np.clip(np.round(
+            (o.transpose(2, 0, 1) if last else o) * scale), 0, 255).astype(np.uint8), image)
+    return env
+
+
+def evaluate(agent, eval_envs, episodes, device, seed):
+    """Mode actions; the episodes run in batches of len(eval_envs) env copies, one `act` per step (the
+    rows of ended episodes are computed and ignored). Returns mean return and success rate (NaN for envs
+    without info['success']). Its own seed, torch's generator restored: training never changes."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         returns, successes = [], []
-        for i in range(episodes):
-            obs, info = env.reset(seed=seed + i)
-            state, total, done = agent.initial_state(device), 0.0, False
-            while not done:
-                x = torch.as_tensor(as_obs(obs), device=device)[None]
+        for first in range(0, episodes, len(eval_envs)):
+            batch = eval_envs[:episodes - first]
+            obs = [env.reset(seed=seed + first + i)[0] for i, env in enumerate(batch)]
+            total, done = [0.0] * len(batch), [False] * len(batch)
+            state = agent.initial_state(device, len(batch))
+            while not all(done):
+                x = torch.as_tensor(np.stack([as_obs(o) for o in obs]), device=device)
                 action, state = agent.act(x, state, explore=False)
-                obs, r, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-                total, done = total + r, terminated or truncated
-            returns.append(total)
-            successes.append(float(info["success"]) if "success" in info else float("nan"))
+                for i, env in enumerate(batch):
+                    if not done[i]:
+                        step = env.step(to_env_action(action[i], env.action_space))
+                        obs[i], r, terminated, truncated, info = step
+                        total[i], done[i] = total[i] + r, terminated or truncated
+                        successes += [float(info.get("success", np.nan))] if done[i] else []
+            returns += total
         return float(np.mean(returns)), float(np.mean(successes))
 
 
@@ -609,9 +685,9 @@ def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=Non
         if terminated or truncated:
             break
     wm, real = agent.wm, np.stack(frames)
-    history, preds = agent.initial_state(device), []
+    history, preds = agent.initial_state(device)[0], []
     for t in range(len(real)):
-        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])
+        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])[0]
         if t < context:  # observed: the myopic posterior
             z = wm.tssm.sample(wm.tssm.post_net(wm.encoder(torch.as_tensor(real[t:t + 1], device=device))), True)
         else:  # imagined: the prior's mode
@@ -665,8 +741,8 @@ def main(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     # the env (seeded with its action space) and a separate env for evaluation episodes
-    env = envs.make_env(args.env_id, seed=args.seed, **env_kwargs(args))
-    eval_env = envs.make_env(args.env_id, **env_kwargs(args))
+    env = make_env(args, seed=args.seed)
+    eval_envs = [make_env(args) for _ in range(min(args.eval_episodes, 50))]
     space = env.action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     act_dim = space.n if discrete else int(np.prod(space.shape))
@@ -683,7 +759,7 @@ def main(args):
         state = torch.load(args.resume, map_location=device, weights_only=True)
         agent.load_state_dict(state["agent"])
         step = state.get("counters", {}).get("step", 0)
-        ret, success = evaluate(agent.eval(), eval_env, args.eval_episodes, device, 10_000 + step)
+        ret, success = evaluate(agent.eval(), eval_envs, args.eval_episodes, device, 10_000 + step)
         out = dict(step=step, eval_return=ret, eval_success=success, eval_episodes=args.eval_episodes,
                    run_dir=run_dir)
         with open(os.path.join(run_dir, "eval.json"), "w") as f:
@@ -741,7 +817,7 @@ def main(args):
         wall = wall0 + time.time() - start
         # evaluate with the mode action, on the eval env and its own seeds
         if step % args.eval_every == 0 or step == args.total_steps:
-            eval_return, eval_success = evaluate(agent, eval_env, args.eval_episodes, device,
+            eval_return, eval_success = evaluate(agent, eval_envs, args.eval_episodes, device,
                                                  10_000 + step)
             pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
             writer.add_scalar("charts/eval_return", eval_return, step)
@@ -815,10 +891,11 @@ def validate(args):
     require(args.horizon < args.seq_len, f"--horizon ({args.horizon}) must be below --seq-len "
             f"({args.seq_len}): imagined steps use the positions the transformer was trained on")
     require(args.deter % args.n_head == 0, f"--deter ({args.deter}) must divide by --n-head ({args.n_head})")
-    require(args.env_id in gym.registry, f"--env-id: unknown id {args.env_id!r}; try HiddenOrderBalls-v0, "
-            f"InvertedPendulum-v5 or Pendulum-v1")
+    require(":" in args.env_id or args.env_id in gym.registry, f"--env-id: unknown id "
+            f"{args.env_id!r}; try HiddenOrderBalls-v0, InvertedPendulum-v5, Pendulum-v1 or module:id")
     require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),
             f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
+    make_env(args)  # its observation and action spaces
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:

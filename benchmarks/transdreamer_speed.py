@@ -1,4 +1,4 @@
-"""TransDreamer speed: world-model update and imagination, cached vs recomputed, beside dreamer.py's RSSM.
+"""TransDreamer speed: world-model update, imagination, acting and evaluation, beside dreamer.py's RSSM.
 
     python benchmarks/transdreamer_speed.py [--repeats 10] [--threads 0]
 
@@ -6,7 +6,10 @@ Both models at the default laptop sizes (width 128, 16 x 16 latents, HiddenOrder
 egocentric frames, windows 16 x 32, horizon 15, K = 256 imagination starts for TransDreamer, all B*T = 512 starts
 for Dreamer). Prints
 milliseconds per world-model update (forward, backward, optimizer step) and per imagination rollout (no
-gradient), with the cache/recompute ratio measured in the same run.
+gradient), with the cache/recompute ratio measured in the same run; then TransDreamer's acting per env step over a
+100-step episode (windows of 32 and of 100) with its key-value cache and recomputing the history at every step,
+and each agent's 50-episode
+evaluation (untrained weights, 100-step episodes) on 50 env copies in one batch against one copy at a time.
 """
 
 import argparse
@@ -86,6 +89,33 @@ def main():
         print(f"| {name} | {update_ms:.0f} | " + ", ".join(f"{k}: {v:.0f}" for k, v in imag.items()) + " |")
     imag = rows[1][2]
     print(f"TSSM imagination: recomputed / cached = x{imag['recomputed, 256 starts'] / imag['cached, 256 starts']:.1f}")
+    acting_and_evaluation()
+
+
+def acting_and_evaluation():
+    """TransDreamer's acting with and without its cache; both agents' evaluation batched and one at a time."""
+    for seq_len in (32, 100):  # the default window (the history moves on after 31 steps), balls3mem's
+        args = transdreamer.parse_args(["--seq-len", str(seq_len)])
+        env = envs.make_env(args.env_id, seed=0, **transdreamer.env_kwargs(args))
+        agent = transdreamer.TransDreamer(env.observation_space.shape, 4, True, args).eval()
+        frame = torch.as_tensor(env.reset(seed=0)[0])[None]
+        ms = {}
+        for name, keep in (("cached", True), ("recomputed", False)):
+            def episode():
+                state = agent.initial_state("cpu")
+                for _ in range(100):
+                    state = agent.act(frame, state if keep else (state[0], None), explore=False)[1]
+            ms[name] = timed(episode, 3) / 100
+        print(f"TSSM acting per env step (100-step episode, T = {seq_len}): cached {ms['cached']:.2f} ms, "
+              f"recomputed {ms['recomputed']:.2f} ms: x{ms['recomputed'] / ms['cached']:.2f}")
+    for name, module, cls in (("Dreamer", dreamer, dreamer.Dreamer),
+                              ("TransDreamer", transdreamer, transdreamer.TransDreamer)):
+        args = module.parse_args([])
+        copies = [module.make_env(args) for _ in range(50)]
+        agent = cls(copies[0].observation_space.shape, 4, True, args).eval()
+        batched = timed(lambda: module.evaluate(agent, copies, 50, "cpu", 0), 1) / 1000
+        one = timed(lambda: module.evaluate(agent, copies[:1], 50, "cpu", 0), 1) / 1000
+        print(f"{name} evaluation, 50 episodes: one at a time {one:.2f} s, batched {batched:.2f} s: x{one / batched:.1f}")
 
 
 if __name__ == "__main__":

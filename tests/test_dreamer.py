@@ -5,6 +5,7 @@ import dataclasses
 import math
 import os
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -642,3 +643,146 @@ def test_the_reconstruction_nll_sums_over_the_pixels():
         agent.wm.decoder.net[-1].bias.fill_(0.5)
     _, metrics, _ = agent.world_model_loss(dict(batch, obs=torch.zeros_like(batch["obs"])))
     assert metrics["recon_loss"] == pytest.approx(73.5, rel=1e-6)
+
+
+class CountingAgent:
+    """A stand-in agent whose action depends on the episode's observations so far, which its state carries, so that
+    a batch row holding another episode's state changes the actions."""
+
+    def __init__(self):
+        self.batches = []
+
+    def initial_state(self, device, n=1):
+        return torch.zeros(n), (torch.zeros(n, 2), None)  # nested, as the agents' states are
+
+    def act(self, obs, state, explore):
+        self.batches.append(len(obs))
+        seen = state[0] + obs.flatten(1).float().sum(1)  # the sum of the episode's observations so far
+        return torch.eye(2)[(seen * 7).long() % 2], (seen, state[1])
+
+
+def test_batched_evaluation_plays_the_same_episodes_as_one_at_a_time():
+    # 7 CartPole episodes on 3 env copies (batches of 3, 3, 1), of lengths 12, 37, 58, 32, 37, 22, 70: the first
+    # batch's first row ends first, and the rows that go on must keep their own states
+    one, batched = CountingAgent(), CountingAgent()
+    expected = dreamer.evaluate(one, [envs.make_env("CartPole-v1")], 7, "cpu", 0)
+    got = dreamer.evaluate(batched, [envs.make_env("CartPole-v1") for _ in range(3)], 7, "cpu", 0)
+    assert got[0] == expected[0] and np.isnan(got[1]) and np.isnan(expected[1])  # CartPole has no success
+    assert set(one.batches) == {1}
+    lengths = []  # the episodes' lengths, one at a time
+    env = envs.make_env("CartPole-v1")
+    for i in range(7):
+        obs, _ = env.reset(seed=i)
+        agent, state, n, done = CountingAgent(), CountingAgent().initial_state("cpu"), 0, False
+        while not done:
+            action, state = agent.act(torch.as_tensor(dreamer.as_obs(obs))[None], state, False)
+            obs, _, terminated, truncated, _ = env.step(int(action.argmax()))
+            n, done = n + 1, terminated or truncated
+        lengths.append(n)
+    assert np.mean(lengths) == expected[0] and lengths[0] < min(lengths[1:3])
+    # one act per step of a batch's longest episode, on the whole batch
+    assert batched.batches == [3] * max(lengths[:3]) + [3] * max(lengths[3:6]) + [1] * lengths[6]
+
+
+SPACES_dreamer = '''
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+import envs
+
+
+class Spaces(gym.Env):
+    """HiddenOrderBalls with 1 ball, its frames and actions in another space."""
+
+    def __init__(self, kind):
+        self.balls, self.kind, self.actions = envs.HiddenOrderBalls(num_balls=1, view="egocentric"), kind, []
+        self.observation_space = {"channel_last": spaces.Box(0, 255, (14, 14, 3), np.uint8),
+                                  "float": spaces.Box(0.0, 1.0, (3, 14, 14), np.float32),
+                                  "dict": spaces.Dict({"x": spaces.Box(0.0, 1.0, (2,))}),
+                                  "matrix_obs": spaces.Box(0.0, 1.0, (2, 2))}.get(kind, self.balls.observation_space)
+        self.action_space = {"start": spaces.Discrete(4, start=-1), "multi": spaces.MultiDiscrete([2, 2]),
+                             "unbounded": spaces.Box(-np.inf, np.inf, (1,)),
+                             "matrix_act": spaces.Box(-1.0, 1.0, (2, 2))}.get(kind, spaces.Discrete(4))
+
+    def view(self, frame):
+        return frame.transpose(1, 2, 0) if self.kind == "channel_last" else (frame / 255.0).astype(np.float32) \\
+            if self.kind == "float" else frame
+
+    def reset(self, seed=None, options=None):
+        frame, info = self.balls.reset(seed=seed)
+        return self.view(frame), info
+
+    def step(self, action):
+        self.actions.append(int(action))
+        frame, reward, terminated, truncated, info = self.balls.step(int(action) + (self.kind == "start"))
+        return self.view(frame), reward, terminated, truncated, info
+
+
+for kind in ("channel_last", "float", "dict", "matrix_obs", "start", "multi", "unbounded", "matrix_act"):
+    gym.register(f"Spaces_{kind}-v0", entry_point=Spaces, kwargs={"kind": kind})
+'''
+
+
+@pytest.fixture
+def spaces_module(tmp_path, monkeypatch):
+    (tmp_path / "spacesmod.py").write_text(SPACES_dreamer)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "spacesmod"
+
+
+@pytest.mark.parametrize("kind", ["channel_last", "float"])
+def test_images_channel_last_or_in_0_1_reach_the_encoder_as_channels_first_uint8(spaces_module, kind):
+    env = dreamer.make_env(dreamer.Args(env_id=f"{spaces_module}:Spaces_{kind}-v0"))  # Gymnasium's module:id form
+    reference = envs.HiddenOrderBalls(num_balls=1, view="egocentric")
+    assert env.observation_space.shape == (3, 14, 14) and env.observation_space.dtype == np.uint8
+    obs, _ = env.reset(seed=4)
+    np.testing.assert_array_equal(obs, reference.reset(seed=4)[0])
+    np.testing.assert_array_equal(env.step(1)[0], reference.step(1)[0])
+
+
+@pytest.mark.parametrize("kind,says", [("dict", "FlattenObservation"), ("matrix_obs", "FlattenObservation"),
+                                       ("multi", "not Discrete or a bounded 1-D Box"),
+                                       ("matrix_act", "not Discrete or a bounded"), ("unbounded", "ClipAction")])
+def test_unsupported_spaces_are_refused_in_one_line_naming_the_space(spaces_module, kind, says, capsys):
+    with pytest.raises(SystemExit):
+        dreamer.parse_args(["--env-id", f"{spaces_module}:Spaces_{kind}-v0"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"Spaces_{kind}-v0" in err and says in err and "space" in err
+
+
+def test_a_discrete_space_with_a_start_gets_its_own_action_values(spaces_module, tmp_path):
+    # Discrete(4, start=-1): the env must be sent -1 .. 2 (envs' action check refuses anything else) and the replay
+    # must hold the one-hot of action - start
+    out = dreamer.main(_tiny_main_args(tmp_path, f"{spaces_module}:Spaces_start-v0", total_steps=120, eval_every=120,
+                                      checkpoint_every=120))
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    actions = replay["prev_action"].numpy()
+    assert set(actions.sum(1)) == {0.0, 1.0} and actions[:, 0].sum() > 0 and actions[:, 3].sum() > 0
+
+
+def test_the_env_gets_start_shifted_actions():
+    space = gym.spaces.Discrete(4, start=-1)
+    for k in range(4):
+        action = torch.eye(4)[k][None]
+        assert dreamer.to_env_action(action, space) == k - 1
+        np.testing.assert_array_equal(dreamer.from_env_action(k - 1, space), np.eye(4)[k])
+
+
+def test_the_actor_sees_imagined_states_without_their_gradient():
+    # continuous actions (dynamics backprop): the imagined states carry the actions' gradient, the actor's input
+    # must not, so that the actor loss reaches the actor only through its actions
+    agent, batch = _agent_and_batch("Pendulum-v1")
+    seen, dist = [], agent.actor.dist
+
+    def spy(feat):
+        seen.append(feat.requires_grad)
+        return dist(feat)
+
+    agent.actor.dist = spy
+    imagined = []
+    imagine = agent.imagine
+    agent.imagine = lambda start: imagined.append(imagine(start)) or imagined[-1]
+    agent.update(batch)
+    assert len(seen) == agent.args.horizon and not any(seen)
+    assert imagined[0][0][1:].requires_grad  # the states themselves do carry it

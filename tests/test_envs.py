@@ -512,3 +512,52 @@ def test_four_rooms_goal_on_the_last_step_terminates_and_is_not_truncated():
     env.agent_cell, env.goal_cell = (1, 1), (1, 3)
     results = [env.step(envs.UP)[2:4] for _ in range(100)]
     assert results[-1] == (False, True) and all(r == (False, False) for r in results[:-1])  # the limit: truncated
+
+
+def test_next_observations_are_optional_and_one_number_observations_become_columns():
+    data = {k: v for k, v in _tiny_dataset().items() if k != "next_observations"}  # as D4RL's get_dataset() may
+    data["observations"] = np.arange(6.0)  # (N,): one number per row
+    out = envs._validated(data, "tiny")
+    assert "next_observations" not in out and out["observations"].shape == (6, 1)
+    assert [len(ep["rewards"]) for ep in envs.split_episodes(out)] == [2, 3, 1]
+    with pytest.raises(ValueError, match="missing key 'rewards'"):
+        envs._validated({k: v for k, v in data.items() if k != "rewards"}, "tiny")
+
+
+def test_a_discrete_space_with_a_start_takes_its_own_values_only():
+    space = gym.spaces.Discrete(3, start=-1)
+    assert [envs._checked(np.int64(a), space) for a in (-1, 0, 1)] == [-1, 0, 1]
+    with pytest.raises(ValueError, match="outside the action space"):
+        envs._checked(np.int64(2), space)
+
+
+def test_module_colon_id_imports_the_module_that_registers_the_env(tmp_path, monkeypatch):
+    (tmp_path / "corridor.py").write_text("import gymnasium as gym\n"
+                                          "gym.register('Corridor-v0', entry_point='gymnasium.envs.classic_control:"
+                                          "CartPoleEnv')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert envs.make_env("corridor:Corridor-v0").observation_space.shape == (4,)
+    with pytest.raises(ValueError, match="no module 'nosuchmodule' found"):
+        envs.make_env("nosuchmodule:Corridor-v0")
+
+
+@pytest.mark.parametrize("lead_x,lead_v,brakes", [
+    (37.0, 8.0, True),   # |70 - 37| = 33 = dt v + v (v - dt) / 2 = 2 + 31: on the edge, brakes
+    (36.0, 8.0, False),  # 34 > 33: speeds up
+    (60.0, 4.0, False),  # 10 > 0.25 * 4 + 0.5 * 4 * 3.75 = 8.5
+    (62.0, 4.0, True),   # 8 <= 8.5
+    (70.5, 1.0, True),   # past the sign: |70 - 70.5| = 0.5 <= 0.25 + 0.5 * 0.75 = 0.625
+    (71.0, 1.0, False),  # 1 > 0.625: the creeping lead drives on past the sign
+])
+def test_car_braking_rule_at_its_edges(lead_x, lead_v, brakes):
+    env = _car(0.0, 10.0, lead_x, lead_v, braking=True)
+    obs, *_ = env.step(np.array([0.0]))
+    np.testing.assert_allclose(obs[2:], [lead_x + 0.25 * lead_v, lead_v + (-0.25 if brakes else 0.25)])
+
+
+def test_car_lead_drives_on_once_it_has_stopped():
+    env = _car(0.0, 0.0, 69.95, 0.25, braking=True)  # 0.05 <= 0.25 * 0.25 + 0: brakes to 0 in one step
+    obs, *_ = env.step(np.array([0.0]))
+    assert obs[3] == 0.0 and not env.lead_braking
+    obs, *_ = env.step(np.array([0.0]))
+    assert obs[3] == 0.25  # stopped once: it accelerates at +1 from then on

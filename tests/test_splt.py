@@ -357,3 +357,74 @@ def test_a_long_evaluation_says_how_far_it_is(capsys):
     assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
     assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and f"crash rate {np.mean(crashed[:2]):.2f}" in lines[1]
     assert all("min left" in line for line in lines)
+
+
+def _pendulum_file(tmp_path, steps=300, drop=()):
+    """A D4RL file of random Pendulum-v1 steps (3-d observations, 1-d actions in [-2, 2])."""
+    env = envs.make_env("Pendulum-v1")
+    data = envs.collect_dataset(env, lambda obs, rng: env.action_space.sample(), steps, seed=0)
+    path = str(tmp_path / "pendulum.npz")
+    envs.save_dataset(path, data)
+    if drop:  # a file as D4RL's get_dataset() may write it
+        with np.load(path) as f:
+            np.savez(path, **{k: f[k] for k in f.files if k not in drop})
+    return path
+
+
+@pytest.mark.parametrize("env_id,says", [("Hopper-v5", "observations of shape (3,) do not fit --env-id Hopper-v5, "
+                                                       "whose observations have shape (11,)"),
+                                         ("MountainCar-v0", "SPLT plans continuous actions"),
+                                         ("InvertedPendulum-v5", "do not fit")])
+def test_a_dataset_that_does_not_fit_its_env_is_refused_before_training(tmp_path, capsys, env_id, says):
+    with pytest.raises(SystemExit):
+        splt.parse_args(["--dataset", _pendulum_file(tmp_path), "--env-id", env_id])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert says in err and "error: --" in err
+
+
+def test_actions_that_do_not_fit_are_refused_naming_both_spaces(tmp_path):
+    data = envs.load_dataset(_pendulum_file(tmp_path))
+    two_dims = dict(data, observations=data["observations"][:, :2])  # Pendulum's torques in [-2, 2], not [-1, 1]
+    with pytest.raises(ValueError, match=r"actions of shape \(1,\) \(float32, -2 to 1.99\) do not fit --env-id "
+                                         r"MountainCarContinuous-v0's action space Box\(-1.0, 1.0"):
+        splt.check_fit(two_dims, "MountainCarContinuous-v0")
+    ints = dict(data, observations=np.zeros((300, 4), np.float32), actions=np.zeros(300, np.int64))
+    with pytest.raises(ValueError, match="do not fit --env-id InvertedPendulum-v5's action space"):
+        splt.check_fit(ints, "InvertedPendulum-v5")  # CartPole's integer actions on a Box env
+
+
+def test_a_dataset_without_next_observations_is_refused_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        splt.parse_args(["--dataset", _pendulum_file(tmp_path, drop=("next_observations",))])
+    assert "needs next_observations" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_path, capsys):
+    out = splt.main(_tiny_args(tmp_path, dataset=_pendulum_file(tmp_path)))
+    assert "without --env-id: the model is trained and saved, not evaluated" in capsys.readouterr().out.splitlines()[0]
+    assert "eval_return" not in out
+    args = splt.parse_args(["--resume", os.path.join(out["run_dir"], "checkpoint.pt"), "--eval-only",
+                            "--env-id", "Pendulum-v1", "--eval-episodes", "1", "--run-dir", str(tmp_path / "ev")])
+    assert np.isfinite(splt.main(args)["eval_return"])
+
+
+def test_each_decoder_head_reads_the_token_before_what_it_predicts():
+    # latents fixed (the encoders stubbed): the policy head predicts a_t from the s_t token, so changing a_2 leaves
+    # the predicted a_0 .. a_2 alone and moves a_3; the world head predicts s_{t+1} - s_t, r_t, V_t from the a_t
+    # token, so changing a_2 leaves t = 0, 1 alone and moves t = 2
+    model, windows, args = _model()
+    torch.manual_seed(1)
+    for p in model.parameters():  # weights large enough that every path shows (the N(0, 0.02) init hides some)
+        torch.nn.init.normal_(p, std=0.3)
+    batch, valid = windows.sample(2, np.random.default_rng(0))
+    obs_n, act_n = model.normalize(batch["obs"], batch["act"])
+    model.encode = lambda *a: (torch.full((2, args.n_world), 50.0), torch.full((2, args.n_policy), -50.0))
+    with torch.no_grad():
+        base = model(obs_n, act_n, valid)
+        moved_act = act_n.clone()
+        moved_act[:, 2] += 3.0
+        moved = model(obs_n, moved_act, valid)
+    same = lambda k, t: torch.allclose(base[k][:, t], moved[k][:, t], atol=1e-4)  # noqa: E731
+    assert all(same("action", t) for t in range(3)) and not same("action", 3)
+    assert all(same(k, t) for k in ("diff", "reward", "value") for t in range(2))
+    assert not same("diff", 2) and not same("reward", 2)

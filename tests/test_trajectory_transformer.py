@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import envs
 import trajectory_transformer as tt
 
 TINY = dict(n_layer=2, n_head=2, n_embd=32, dropout=0.0)
@@ -339,37 +340,60 @@ def test_a_value_on_a_bin_edge_goes_to_the_upper_bin():
     np.testing.assert_array_equal(disc.encode(np.array([[0.5], [0.0], [0.1], [1.0]]))[:, 0], [5, 0, 1, 9])
 
 
-def test_quantile_bins_read_integer_actions_back_exactly():
+def test_integer_actions_get_one_bin_each_and_come_back_as_the_envs_values():
     import gymnasium as gym
 
-    actions = np.repeat(np.arange(4.0), [10, 30, 5, 55])[:, None]  # a skewed discrete action column
-    disc = tt.Discretizer(actions, 16)  # many bins share an edge: each integer must encode to its own
-    space = gym.spaces.Discrete(4)
-    for a in range(4):
+    # shares 0.6 / 0.395 / 0.004 / 0.001 of actions -1, 0, 1, 2 (a Discrete(4, start=-1)): quantile bins alone put
+    # the two rare actions in one bin; integer bins give each its own, and the env gets the value back
+    actions = np.repeat(np.arange(-1.0, 3.0), [600, 395, 4, 1])[:, None]
+    merged = tt.Discretizer(actions, 16)
+    assert merged.encode(np.array([1.0]), dims=[0]) == merged.encode(np.array([2.0]), dims=[0])
+    disc = tt.Discretizer(actions, 16, integer=[0])
+    np.testing.assert_array_equal(disc.encode(np.arange(-1.0, 3.0)[:, None]).ravel(), [0, 1, 2, 3])
+    space = gym.spaces.Discrete(4, start=-1)
+    for a in range(-1, 3):
         assert tt.to_env_action(disc.encode(np.array([float(a)]), dims=[0]), disc, [0], space) == a
+
+
+def test_goal_cells_share_the_state_bins_and_stay_out_of_the_other_fits():
+    # the goals (extra rows for dims 0 and 1) widen the state dims' range; dim 2 is fitted on the data alone
+    data = np.array([[0.0, 0.0, 5.0], [1.0, 1.0, 6.0]])
+    disc = tt.Discretizer(data, 4, "uniform", extra=np.array([[3.0, 2.0]]))
+    np.testing.assert_allclose(disc.edges, [np.linspace(0, 3, 5), np.linspace(0, 2, 5), np.linspace(5, 6, 5)])
 
 
 def test_token_weights_put_the_action_weight_on_actions_only():
     np.testing.assert_array_equal(tt.token_weights(2, 1, 5.0), [1, 1, 5, 1, 1])  # s, s, a, r, V
 
 
+class FirstFavoured(torch.nn.Module):
+    """A stand-in GPT over 2 bins whose logits favour bin 0 by 2 at the first input, uniform elsewhere."""
+    D = 4
+
+    def forward(self, x, start, goal=None):
+        logits = torch.zeros(*x.shape, 2)
+        logits[:, 0] = torch.tensor([2.0, 0.0])
+        return logits
+
+
 def test_batch_loss_weights_each_prediction_by_its_target_token():
     # D = 4 (s, a, r, V): tokens 0..4 of a window; targets are tokens 1..4 (dims a, r, V, s), weights [5, 1, 1, 1].
     # Logits favour the first target by 2 (CE ln(1 + e^-2)), the rest are uniform (CE ln 2): the loss is
     # (5 ln(1 + e^-2) + 3 ln 2) / 4 = 0.678520 (weights read at the input tokens would give [1, 5, 1, 1])
-    class Stub(torch.nn.Module):
-        D = 4
-
-        def forward(self, x, start, goal=None):
-            logits = torch.zeros(*x.shape, 2)
-            logits[:, 0] = torch.tensor([2.0, 0.0])
-            return logits
-
     bins = torch.tensor([[1, 0, 1, 1, 0]])
-    loss = tt.batch_loss(Stub(), bins, torch.ones(1, 5), None, torch.as_tensor(tt.token_weights(1, 1, 5.0)))
+    loss = tt.batch_loss(FirstFavoured(), bins, torch.ones(1, 5), None, torch.as_tensor(tt.token_weights(1, 1, 5.0)))
     hand = (5 * math.log(1 + math.exp(-2)) + 3 * math.log(2)) / 4
     assert hand == pytest.approx(0.678520, abs=1e-6)
     assert loss.item() == pytest.approx(hand, rel=1e-6)
+
+
+def test_batch_loss_masks_each_prediction_by_its_target_token():
+    # the window's last two tokens are padding (mask [1, 1, 1, 0, 0]): the predictions made at inputs 0 and 1
+    # (targets 1, 2) count, those whose targets are padding do not. Logits favour the first target by 2, every other
+    # is uniform; weights 1: (ln(1 + e^-2) + ln 2) / 2 (the mask read at the inputs would count three predictions)
+    bins = torch.tensor([[1, 0, 1, 1, 0]])
+    loss = tt.batch_loss(FirstFavoured(), bins, torch.tensor([[1.0, 1, 1, 0, 0]]), None, torch.ones(4))
+    assert loss.item() == pytest.approx((math.log(1 + math.exp(-2)) + math.log(2)) / 2, rel=1e-6)
 
 
 def test_plan_scores_expected_reward_plus_discounted_terminal_value(monkeypatch):
@@ -472,3 +496,57 @@ def test_a_long_evaluation_says_how_far_it_is(capsys):
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluation:")]
     assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
     assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and all("min left" in line for line in lines)
+
+
+def _pendulum_file(tmp_path, steps=300, drop=()):
+    """A D4RL file of random Pendulum-v1 steps (3-d observations, 1-d actions in [-2, 2])."""
+    env = envs.make_env("Pendulum-v1")
+    data = envs.collect_dataset(env, lambda obs, rng: env.action_space.sample(), steps, seed=0)
+    path = str(tmp_path / "pendulum.npz")
+    envs.save_dataset(path, data)
+    if drop:  # a file as D4RL's get_dataset() may write it
+        with np.load(path) as f:
+            np.savez(path, **{k: f[k] for k in f.files if k not in drop})
+    return path
+
+
+@pytest.mark.parametrize("env_id,says", [("Hopper-v5", "observations of shape (3,) do not fit --env-id Hopper-v5, "
+                                                       "whose observations have shape (11,)"),
+                                         ("MountainCar-v0", "observations of shape (3,)"),
+                                         ("InvertedPendulum-v5", "do not fit")])
+def test_a_dataset_that_does_not_fit_its_env_is_refused_before_training(tmp_path, capsys, env_id, says):
+    with pytest.raises(SystemExit):
+        tt.parse_args(["--dataset", _pendulum_file(tmp_path), "--env-id", env_id])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert says in err and "error: --dataset: " in err
+
+
+def test_actions_that_do_not_fit_are_refused_naming_both_spaces(tmp_path):
+    path = _pendulum_file(tmp_path)
+    data = envs.load_dataset(path)
+    two_dims = dict(data, observations=data["observations"][:, :2])  # Pendulum's torques in [-2, 2], not [-1, 1]
+    with pytest.raises(ValueError, match=r"actions of shape \(1,\) \(float32, -2 to 1.99\) do not fit --env-id "
+                                         r"MountainCarContinuous-v0's action space Box\(-1.0, 1.0"):
+        tt.check_fit(two_dims, "MountainCarContinuous-v0")
+    # CartPole's integer actions on a Box env, one-hot columns on a Discrete env
+    ints = dict(data, observations=np.zeros((300, 4), np.float32), actions=np.zeros(300, np.int64))
+    with pytest.raises(ValueError, match="do not fit --env-id InvertedPendulum-v5's action space"):
+        tt.check_fit(ints, "InvertedPendulum-v5")
+    onehot = dict(ints, actions=np.eye(2, dtype=np.int64)[np.zeros(300, int)])
+    with pytest.raises(ValueError, match=r"actions of shape \(2,\) .* do not fit --env-id CartPole-v1"):
+        tt.check_fit(onehot, "CartPole-v1")
+    tt.check_fit(ints, "CartPole-v1")  # the fitting case passes
+
+
+def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_path, capsys):
+    path = _pendulum_file(tmp_path, drop=("next_observations",))  # not used outside goal relabelling
+    out = tt.main(_tiny_args(tmp_path, dataset=path, train_steps=20, log_every=10))
+    printed = capsys.readouterr().out.splitlines()
+    assert "without --env-id: the model is trained and saved, not evaluated" in printed[0]
+    assert "eval_return" not in out
+    args = tt.parse_args(["--resume", os.path.join(out["run_dir"], "checkpoint.pt"), "--eval-only",
+                          "--env-id", "Pendulum-v1", "--eval-episodes", "1", "--run-dir", str(tmp_path / "ev")])
+    assert args.dataset == path  # the checkpoint's dataset, not the built-in default
+    result = tt.main(args)
+    assert np.isfinite(result["eval_return"]) and np.isnan(result["eval_success"])  # Pendulum has no success
+    assert "success" not in capsys.readouterr().out.splitlines()[-1]

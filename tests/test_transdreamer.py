@@ -5,6 +5,7 @@ import dataclasses
 import math
 import os
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -187,9 +188,9 @@ def test_update_imagines_from_a_context_recomputed_with_the_updated_weights():
                                       start["is_first"])
         torch.testing.assert_close(start["h"], fresh["h"][torch.arange(len(start["t"])), start["t"]],
                                    atol=1e-5, rtol=1e-5)
-        for (k, v), (k2, v2) in zip(start["kv"], fresh["kv"]):
-            torch.testing.assert_close(k, k2, atol=1e-5, rtol=1e-5)
-            torch.testing.assert_close(v, v2, atol=1e-5, rtol=1e-5)
+        for (k, v), (k2, v2) in zip(start["kv"], fresh["kv"]):  # the windows' keys, read by each start's b
+            torch.testing.assert_close(k[start["b"]], k2, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(v[start["b"]], v2, atol=1e-5, rtol=1e-5)
         torch.manual_seed(2)
         cached = agent.imagine(start, cache=True)
         torch.manual_seed(2)
@@ -298,7 +299,7 @@ def test_acting_keeps_the_last_context_tokens():
     for t in range(12):
         action, history = agent.act(batch["obs"][:1, t % 10], history, explore=True)
         assert action.shape == (1, 4) and action.sum() == 1
-    assert history.shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
+    assert history[0].shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
 
 
 def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
@@ -526,6 +527,25 @@ def test_posterior_states_are_samples_not_the_mode():
     assert (freq - probs).abs().max() < 0.03
 
 
+def test_acting_with_the_cache_equals_recomputing_the_history_every_step():
+    # three episodes at once for 25 steps (the window of T - 1 = 9 tokens fills, then moves on): the cached h at each
+    # step must be the output of a transformer run from scratch over the last tokens at positions 0 .. m-1
+    agent, batch = _agent_and_batch()
+    state, tssm = agent.initial_state("cpu", 3), agent.wm.tssm
+    for t in range(25):
+        tokens = state[0]
+        h, _ = agent.history_state(*state)
+        m = tokens.shape[1]
+        assert m == min(t, TINY["seq_len"] - 1) and (state[1] is None) == (t <= 1 or t >= TINY["seq_len"])
+        if m:
+            causal = torch.ones(m, m, dtype=torch.bool).tril()[None, None]
+            recomputed = tssm.transformer(tssm.token(tokens), torch.arange(m).expand(3, -1), causal)[0][:, -1]
+            torch.testing.assert_close(h, recomputed, atol=1e-5, rtol=1e-5)
+        else:
+            assert h.abs().sum() == 0
+        action, state = agent.act(batch["obs"][:3, t % 10], state, explore=True)
+
+
 def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
     agent, batch = _agent_and_batch()
     history = agent.initial_state("cpu")
@@ -535,8 +555,8 @@ def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
         action, history = agent.act(obs, history, explore=False)
         torch.manual_seed(t)  # act samples z_t first: the same draw
         z = agent.wm.tssm.sample(agent.wm.tssm.post_net(agent.wm.encoder(obs)))
-        torch.testing.assert_close(history[:, -1], torch.cat([z, action], -1))
-        assert history.shape[1] == t + 1
+        torch.testing.assert_close(history[0][:, -1], torch.cat([z, action], -1))
+        assert history[0].shape[1] == t + 1
 
 
 def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
@@ -544,7 +564,7 @@ def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatc
 
     def recording(self, obs, history, explore):
         if explore:
-            calls.append(history.shape[1])
+            calls.append(history[0].shape[1])
         return act(self, obs, history, explore)
 
     monkeypatch.setattr(td.TransDreamer, "act", recording)
@@ -649,3 +669,202 @@ def test_the_slow_critic_is_copied_every_target_every_updates():
         same.append(all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(),
                                                           agent.target_critic.parameters())))
     assert same == [True, False, True]
+
+
+class CountingAgent:
+    """A stand-in agent whose action depends on the episode's observations so far, which its state carries, so that
+    a batch row holding another episode's state changes the actions."""
+
+    def __init__(self):
+        self.batches = []
+
+    def initial_state(self, device, n=1):
+        return torch.zeros(n), (torch.zeros(n, 2), None)  # nested, as the agents' states are
+
+    def act(self, obs, state, explore):
+        self.batches.append(len(obs))
+        seen = state[0] + obs.flatten(1).float().sum(1)  # the sum of the episode's observations so far
+        return torch.eye(2)[(seen * 7).long() % 2], (seen, state[1])
+
+
+def test_batched_evaluation_plays_the_same_episodes_as_one_at_a_time():
+    # 7 CartPole episodes on 3 env copies (batches of 3, 3, 1), of lengths 12, 37, 58, 32, 37, 22, 70: the first
+    # batch's first row ends first, and the rows that go on must keep their own states
+    one, batched = CountingAgent(), CountingAgent()
+    expected = td.evaluate(one, [envs.make_env("CartPole-v1")], 7, "cpu", 0)
+    got = td.evaluate(batched, [envs.make_env("CartPole-v1") for _ in range(3)], 7, "cpu", 0)
+    assert got[0] == expected[0] and np.isnan(got[1]) and np.isnan(expected[1])  # CartPole has no success
+    assert set(one.batches) == {1}
+    lengths = []  # the episodes' lengths, one at a time
+    env = envs.make_env("CartPole-v1")
+    for i in range(7):
+        obs, _ = env.reset(seed=i)
+        agent, state, n, done = CountingAgent(), CountingAgent().initial_state("cpu"), 0, False
+        while not done:
+            action, state = agent.act(torch.as_tensor(td.as_obs(obs))[None], state, False)
+            obs, _, terminated, truncated, _ = env.step(int(action.argmax()))
+            n, done = n + 1, terminated or truncated
+        lengths.append(n)
+    assert np.mean(lengths) == expected[0] and lengths[0] < min(lengths[1:3])
+    # one act per step of a batch's longest episode, on the whole batch
+    assert batched.batches == [3] * max(lengths[:3]) + [3] * max(lengths[3:6]) + [1] * lengths[6]
+
+
+def test_a_start_reads_exactly_its_own_episode_history_before_t():
+    # noise written into one window's context keys and values at position s must move the imagined states of the
+    # starts of that window with t > s in the same episode (step 3 starts an episode), and of no other start
+    agent, batch = _agent_and_batch()
+    batch["is_first"][:, 3] = 1.0
+    with torch.no_grad():
+        _, _, states = agent.world_model_loss(batch)
+        start = agent.start_states(states, batch, np.random.default_rng(1))
+        torch.manual_seed(2)
+        base = agent.imagine(start)[0]
+        b, t = start["b"].numpy(), start["t"].numpy()
+        expected = []
+        for s in (1, 4):
+            noisy = dict(start, kv=[tuple(x.clone() for x in kv) for kv in start["kv"]])
+            for k, v in noisy["kv"]:
+                k[0, :, s] += 5.0
+                v[0, :, s] -= 5.0
+            torch.manual_seed(2)
+            moved = (agent.imagine(noisy)[0] - base).abs().amax((0, 2)) > 1e-4  # per start
+            same_episode = (t >= 3) == (s >= 3)
+            expected.append((b == 0) & (s < t) & same_episode)
+            np.testing.assert_array_equal(moved.numpy(), expected[-1])
+    assert expected[1].any() and ((b == 0) & (1 < t)).any()  # s = 4 moves a start; s = 1 is hidden by the episode cut
+
+
+SPACES_td = '''
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+import envs
+
+
+class Spaces(gym.Env):
+    """HiddenOrderBalls with 1 ball, its frames and actions in another space."""
+
+    def __init__(self, kind):
+        self.balls, self.kind, self.actions = envs.HiddenOrderBalls(num_balls=1, view="egocentric"), kind, []
+        self.observation_space = {"channel_last": spaces.Box(0, 255, (14, 14, 3), np.uint8),
+                                  "float": spaces.Box(0.0, 1.0, (3, 14, 14), np.float32),
+                                  "dict": spaces.Dict({"x": spaces.Box(0.0, 1.0, (2,))}),
+                                  "matrix_obs": spaces.Box(0.0, 1.0, (2, 2))}.get(kind, self.balls.observation_space)
+        self.action_space = {"start": spaces.Discrete(4, start=-1), "multi": spaces.MultiDiscrete([2, 2]),
+                             "unbounded": spaces.Box(-np.inf, np.inf, (1,)),
+                             "matrix_act": spaces.Box(-1.0, 1.0, (2, 2))}.get(kind, spaces.Discrete(4))
+
+    def view(self, frame):
+        return frame.transpose(1, 2, 0) if self.kind == "channel_last" else (frame / 255.0).astype(np.float32) \\
+            if self.kind == "float" else frame
+
+    def reset(self, seed=None, options=None):
+        frame, info = self.balls.reset(seed=seed)
+        return self.view(frame), info
+
+    def step(self, action):
+        self.actions.append(int(action))
+        frame, reward, terminated, truncated, info = self.balls.step(int(action) + (self.kind == "start"))
+        return self.view(frame), reward, terminated, truncated, info
+
+
+for kind in ("channel_last", "float", "dict", "matrix_obs", "start", "multi", "unbounded", "matrix_act"):
+    gym.register(f"Spaces_{kind}-v0", entry_point=Spaces, kwargs={"kind": kind})
+'''
+
+
+@pytest.fixture
+def spaces_module(tmp_path, monkeypatch):
+    (tmp_path / "spacesmod.py").write_text(SPACES_td)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "spacesmod"
+
+
+@pytest.mark.parametrize("kind", ["channel_last", "float"])
+def test_images_channel_last_or_in_0_1_reach_the_encoder_as_channels_first_uint8(spaces_module, kind):
+    env = td.make_env(td.Args(env_id=f"{spaces_module}:Spaces_{kind}-v0"))  # Gymnasium's module:id form
+    reference = envs.HiddenOrderBalls(num_balls=1, view="egocentric")
+    assert env.observation_space.shape == (3, 14, 14) and env.observation_space.dtype == np.uint8
+    obs, _ = env.reset(seed=4)
+    np.testing.assert_array_equal(obs, reference.reset(seed=4)[0])
+    np.testing.assert_array_equal(env.step(1)[0], reference.step(1)[0])
+
+
+@pytest.mark.parametrize("kind,says", [("dict", "FlattenObservation"), ("matrix_obs", "FlattenObservation"),
+                                       ("multi", "not Discrete or a bounded 1-D Box"),
+                                       ("matrix_act", "not Discrete or a bounded"), ("unbounded", "ClipAction")])
+def test_unsupported_spaces_are_refused_in_one_line_naming_the_space(spaces_module, kind, says, capsys):
+    with pytest.raises(SystemExit):
+        td.parse_args(["--env-id", f"{spaces_module}:Spaces_{kind}-v0"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"Spaces_{kind}-v0" in err and says in err and "space" in err
+
+
+def test_a_discrete_space_with_a_start_gets_its_own_action_values(spaces_module, tmp_path):
+    # Discrete(4, start=-1): the env must be sent -1 .. 2 (envs' action check refuses anything else) and the replay
+    # must hold the one-hot of action - start
+    out = td.main(_tiny_main_args(tmp_path, f"{spaces_module}:Spaces_start-v0", total_steps=120, eval_every=120,
+                                      checkpoint_every=120))
+    replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]
+    actions = replay["prev_action"].numpy()
+    assert set(actions.sum(1)) == {0.0, 1.0} and actions[:, 0].sum() > 0 and actions[:, 3].sum() > 0
+
+
+def test_the_env_gets_start_shifted_actions():
+    space = gym.spaces.Discrete(4, start=-1)
+    for k in range(4):
+        action = torch.eye(4)[k][None]
+        assert td.to_env_action(action, space) == k - 1
+        np.testing.assert_array_equal(td.from_env_action(k - 1, space), np.eye(4)[k])
+
+
+def test_the_actor_sees_imagined_states_without_their_gradient():
+    # continuous actions (dynamics backprop): the imagined states carry the actions' gradient, the actor's input
+    # must not, so that the actor loss reaches the actor only through its actions
+    agent, batch = _agent_and_batch("Pendulum-v1")
+    seen, dist = [], agent.actor.dist
+
+    def spy(feat):
+        seen.append(feat.requires_grad)
+        return dist(feat)
+
+    agent.actor.dist = spy
+    imagined = []
+    imagine = agent.imagine
+    agent.imagine = lambda start: imagined.append(imagine(start)) or imagined[-1]
+    agent.update(batch, np.random.default_rng(0))
+    assert len(seen) == agent.args.horizon and not any(seen)
+    assert imagined[0][0][1:].requires_grad  # the states themselves do carry it
+
+
+def test_imagination_samples_the_prior_and_does_not_take_its_mode():
+    # a stubbed prior with class probabilities [0.1, 0.2, 0.3, 0.4] for every latent: over 400 starts, 4 steps and
+    # 4 latents the imagined classes must come out near those shares (the mode would give [0, 0, 0, 1])
+    agent, batch = _agent_and_batch(imag_starts=400)
+    probs = torch.tensor([0.1, 0.2, 0.3, 0.4])
+    tssm = agent.wm.tssm
+    with torch.no_grad():
+        _, _, states = agent.world_model_loss(batch)
+        start = agent.start_states(states, batch, np.random.default_rng(0))
+        class FixedPrior(torch.nn.Module):
+            def forward(self, h):
+                return probs.log().repeat(tssm.stoch).expand(len(h), -1)
+
+        tssm.prior_net = FixedPrior()
+        feats = agent.imagine(start)[0]
+    z = feats[1:, :, agent.args.deter:].reshape(-1, tssm.stoch, tssm.classes)
+    assert (z.sum(-1) == 1).all()
+    torch.testing.assert_close(z.mean((0, 1)), probs, atol=0.03, rtol=0)  # 6,400 draws: std 0.006
+
+
+def test_an_executed_action_replaces_the_action_part_of_the_last_token():
+    agent, batch = _agent_and_batch()
+    _, state = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True)
+    executed = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    tokens, cache = agent.with_action(state, executed)
+    z_dim = agent.wm.tssm.z_dim
+    torch.testing.assert_close(tokens[:, -1, :z_dim], state[0][:, -1, :z_dim])  # z_t kept
+    torch.testing.assert_close(tokens[:, -1, z_dim:], executed)
+    assert cache is state[1] and not torch.equal(state[0], tokens)  # the state given is not changed

@@ -31,8 +31,8 @@ ASSIGNMENTS = {
     "dreamer": ("dreamer.py", ["kl_loss", "lambda_return", "Dreamer.behaviour_loss"], "tests/test_dreamer.py",
                 "kl or lambda or free_nats or actor_loss or critic_loss or behaviour_loss"),
     "transdreamer": ("transdreamer.py", ["episode_mask", "TSSM.context", "TransDreamer.imagine"],
-                     "tests/test_transdreamer.py",
-                     "changing_step or episode_start or cached_imagination or context_recomputed or parallel_context"),
+                     "tests/test_transdreamer.py", "changing_step or episode_start or cached_imagination or "
+                     "context_recomputed or parallel_context or own_episode_history or samples_the_prior"),
     "trajectory_transformer": ("trajectory_transformer.py", ["Discretizer.encode", "tt_loss", "beam_search",
                                                              "Planner.plan"],
                                "tests/test_trajectory_transformer.py",
