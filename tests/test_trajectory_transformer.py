@@ -550,3 +550,43 @@ def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_
     result = tt.main(args)
     assert np.isfinite(result["eval_return"]) and np.isnan(result["eval_success"])  # Pendulum has no success
     assert "success" not in capsys.readouterr().out.splitlines()[-1]
+
+
+SHIFTED_MODULE = '''
+import gymnasium as gym
+from gymnasium import spaces
+
+
+class ShiftedCartPole(gym.Wrapper):
+    """CartPole whose two actions are -1 and 0 (Discrete(2, start=-1)); it records every action it is sent."""
+    sent = []
+
+    def __init__(self):
+        super().__init__(gym.make("CartPole-v1"))
+        self.action_space = spaces.Discrete(2, start=-1)
+
+    def step(self, action):
+        ShiftedCartPole.sent.append(int(action))
+        return self.env.step(int(action) + 1)
+
+
+gym.register("ShiftedCartPole-v0", entry_point=ShiftedCartPole)
+'''
+
+
+def test_discrete_actions_with_a_start_are_planned_and_sent_as_the_envs_values(tmp_path, monkeypatch):
+    # a dataset whose actions are -1 (the env's "left") 97% of the time and 0 3%: after a short training the
+    # likelihood search must send the env its own value -1 at every step (a start left out would send 0)
+    (tmp_path / "shiftmod.py").write_text(SHIFTED_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import shiftmod
+
+    env = envs.make_env("shiftmod:ShiftedCartPole-v0")
+    rng = np.random.default_rng(0)
+    data = envs.collect_dataset(env, lambda obs, r: np.int64(0 if rng.random() < 0.03 else -1), 1500, seed=0)
+    path = str(tmp_path / "shifted.npz")
+    envs.save_dataset(path, data)
+    shiftmod.ShiftedCartPole.sent.clear()
+    tt.main(_tiny_args(tmp_path, dataset=path, env_id="shiftmod:ShiftedCartPole-v0", task="imitation",
+                       train_steps=60, strategy="quantile"))
+    assert shiftmod.ShiftedCartPole.sent and set(shiftmod.ShiftedCartPole.sent) == {-1}
