@@ -423,8 +423,7 @@ def _validated(data, where):
         _require(v.ndim > 0 and len(v) == len(data["observations"]),
                  f"{where}: {k!r} has {v.shape[:1] or 'no'} rows, observations have {len(data['observations'])}")
         _require(v.dtype.kind != "f" or np.all(np.isfinite(v)), f"{where}: {k!r} holds non-finite values")
-        v = v.astype(bool) if k in ("terminals", "timeouts") else v
-        out[k] = v.astype(np.float32) if v.dtype.kind == "f" else v
+        out[k] = v.astype(bool) if k in ("terminals", "timeouts") else v.astype(np.float32) if v.dtype.kind == "f" else v
     return out
 
 
@@ -442,8 +441,9 @@ def load_dataset(path):
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except Exception as e:  # truncated zip, not an npz, pickled objects ...
-        raise ValueError(f"dataset file {path!r} is unreadable: {e}") from e
+    except Exception as e:  # truncated zip, not an npz, pickled objects (dict observations) ...
+        hint = "; dict observations are not supported: flatten them (gymnasium.wrappers.FlattenObservation)"
+        raise ValueError(f"dataset file {path!r} is unreadable: {e}{hint if 'Object arrays' in str(e) else ''}") from e
     return _validated(data, f"dataset file {path!r}")
 
 

@@ -561,3 +561,12 @@ def test_car_lead_drives_on_once_it_has_stopped():
     assert obs[3] == 0.0 and not env.lead_braking
     obs, *_ = env.step(np.array([0.0]))
     assert obs[3] == 0.25  # stopped once: it accelerates at +1 from then on
+
+
+def test_a_file_of_dict_observations_is_named_as_unsupported(tmp_path):
+    path = str(tmp_path / "dicts.npz")
+    data = dict(_tiny_dataset(), observations=np.array([{"x": float(i)} for i in range(6)], dtype=object))
+    np.savez(path, **data)  # np.savez pickles the dicts into an object array
+    with pytest.raises(ValueError, match=r"dict observations are not supported: flatten them \(gymnasium.wrappers."
+                                         r"FlattenObservation\)"):
+        envs.load_dataset(path)
