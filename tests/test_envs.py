@@ -570,3 +570,26 @@ def test_a_file_of_dict_observations_is_named_as_unsupported(tmp_path):
     with pytest.raises(ValueError, match=r"dict observations are not supported: flatten them \(gymnasium.wrappers."
                                          r"FlattenObservation\)"):
         envs.load_dataset(path)
+
+
+def test_four_rooms_never_starts_on_its_goal():
+    env = envs.FourRooms()
+    for seed in range(300):
+        obs, _ = env.reset(seed=seed)
+        assert tuple(obs[:2]) != tuple(obs[2:]) and env.agent_cell != env.goal_cell
+
+
+@pytest.mark.parametrize("ends_on_last", [False, True])
+def test_a_collected_datasets_last_row_ends_its_episode_once(ends_on_last):
+    # 7 steps of FourRooms from (1, 1): six moves into the top wall, then one right. With the goal at (1, 2) the
+    # last step reaches it (a terminal, not also a timeout); with it far away the cut-short episode gets a timeout
+    class Placed(envs.FourRooms):
+        def reset(self, *, seed=None, options=None):
+            _, info = super().reset(seed=seed)
+            self.agent_cell, self.goal_cell = (1, 1), (1, 2) if ends_on_last else (9, 9)
+            return self._obs(), info
+
+    moves = iter([envs.UP] * 6 + [envs.RIGHT])
+    data = envs.collect_dataset(Placed(), lambda obs, rng: next(moves), 7, seed=0)
+    assert data["terminals"][-1] == ends_on_last and data["timeouts"][-1] == (not ends_on_last)
+    assert not (data["terminals"][:-1] | data["timeouts"][:-1]).any()

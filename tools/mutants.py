@@ -174,6 +174,11 @@ MUTANTS = [
      "        self.ego_x += self.dt * self.ego_v", "test_envs.py", "ego position moved with the new speed"),
     ("env-split-terminals-only", "envs.py", 'ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1',
      'ends = np.flatnonzero(data["terminals"]) + 1', "test_envs.py", "episodes not cut at timeouts"),
+    ("env-last-row-both", "envs.py", "truncated = truncated or (t == num_steps - 1 and not terminated)",
+     "truncated = truncated or t == num_steps - 1", "test_envs.py",
+     "a dataset's last row flagged both terminal and timeout"),
+    ("env-start-on-goal", "envs.py", "choice(len(self.free_cells), 2, replace=False)",
+     "choice(len(self.free_cells), 2, replace=True)", "test_envs.py", "FourRooms may start the agent on its goal"),
     # evaluation, checkpoints and datasets
     ("dr-eval-shares-rng", "dreamer.py", "    with torch.random.fork_rng(devices=[]):\n        torch.manual_seed(seed)\n",
      "    if True:\n        pass\n", "test_dreamer.py", "evaluation draws from the training generator"),
