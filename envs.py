@@ -479,7 +479,7 @@ def load_minari(dataset_id):
 def make_env(env_id, seed=None, **kwargs):
     """A project env or any registered Gymnasium env; with a seed, reset and its action space seeded."""
     module, _, name = env_id.rpartition(":")  # Gymnasium's "module:id": importing the module registers the id
-    _require(not module or importlib.util.find_spec(module), f"environment id {env_id!r}: no module {module!r} found")
+    _require(not module or importlib.util.find_spec(module.split(".")[0]), f"environment id {env_id!r}: no module {module!r} found")
     if module:
         importlib.import_module(module)
     _require(name in gym.registry, f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} "
