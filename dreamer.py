@@ -633,7 +633,7 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    # the env (seeded with its action space) and a separate env for evaluation episodes
+    # the env (seeded with its action space) and env copies for batched evaluation episodes
     env = make_env(args, seed=args.seed)
     eval_envs = [make_env(args) for _ in range(min(args.eval_episodes, 50))]
     space = env.action_space

@@ -624,12 +624,7 @@ def main(args):
     obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
     act_dim = episodes[0].shape[1] - obs_dim - 2
     D, length = episodes[0].shape[1], args.context + args.horizon
-    if length * D > args.max_tokens:
-        raise ValueError(f"--context + --horizon = {length} transitions of {D} tokens exceed "
-                         f"--max-tokens {args.max_tokens}")
     integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
-    require(not integer or np.ptp(data["actions"]) < args.n_bins, f"--n-bins {args.n_bins} is "
-            f"fewer than the dataset's {np.ptp(data['actions']) + 1} action values")
     goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
     disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
     windows = Windows(episodes, disc, length, goals)
@@ -776,8 +771,18 @@ def validate(args):
             data = load_data(args)[0]
         except ValueError as e:
             raise ValueError(f"--dataset: {e}") from None
+        values = np.ptp(data["actions"]) + 1 if data["actions"].dtype.kind in "iu" else 0
+        require(values <= args.n_bins, f"--n-bins {args.n_bins} is fewer than the dataset's {values} "
+                "action values (integer actions get a bin each)")
         if args.env_id:
             check_fit(data, args.env_id)
+    require(args.dataset != "four_rooms" or args.n_bins >= 4, "--n-bins must be at least 4 for "
+            "four_rooms' 4 actions (integer actions get a bin each)")
+    shapes = data if from_file else load_data(dataclasses.replace(args, dataset_steps=1))[0]  # one row
+    goal = len(envs.FourRooms.goal_dims) if args.task == "goal" else 0  # goal dims leave the state
+    D = shapes["observations"].shape[1] - goal + shapes["actions"][:1].size + 2  # s, a, r, V tokens
+    require((args.context + args.horizon) * D <= args.max_tokens, f"--context + --horizon = "
+            f"{args.context + args.horizon} transitions of {D} tokens exceed --max-tokens {args.max_tokens}")
 
 def check_fit(data, env_id):
     """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""

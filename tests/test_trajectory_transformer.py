@@ -590,3 +590,16 @@ def test_discrete_actions_with_a_start_are_planned_and_sent_as_the_envs_values(t
     tt.main(_tiny_args(tmp_path, dataset=path, env_id="shiftmod:ShiftedCartPole-v0", task="imitation",
                        train_steps=60, strategy="quantile"))
     assert shiftmod.ShiftedCartPole.sent and set(shiftmod.ShiftedCartPole.sent) == {-1}
+
+
+@pytest.mark.parametrize("argv,says,fits", [
+    (["--context", "60", "--horizon", "14"], "74 transitions of 7 tokens exceed --max-tokens 512", "13"),  # 4 + 1 + 2
+    (["--dataset", "four_rooms", "--task", "goal", "--context", "60", "--horizon", "43"],
+     "103 transitions of 5 tokens exceed", "42"),  # the state's 2 dims + 1 + 2: 515 > 512, 510 fits
+    (["--dataset", "four_rooms", "--task", "goal", "--n-bins", "3"], "--n-bins must be at least 4", "4"),
+])
+def test_settings_the_data_rules_out_are_refused_in_one_line(argv, says, fits, capsys):
+    with pytest.raises(SystemExit):
+        tt.parse_args(argv)
+    assert says in capsys.readouterr().err.strip().splitlines()[-1]
+    tt.parse_args(argv[:-1] + [fits])
