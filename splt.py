@@ -12,7 +12,7 @@ Implementation details:
  3. Latents are bits: Bernoulli(sigmoid(logits)), straight-through; embedded, added to the decoder.
  4. Policy decoder: a_t from the token of s_t; world decoder: s_{t+1} - s_t, r_t and V_t from a_t's.
  5. Loss: z-scored squared errors (actions weighted 5) + beta * KL(Bernoulli(p) || Bernoulli(1/2)).
- 6. Planning: every (policy, world) code pair rolled out as one batch; robust_choice: argmax min.
+ 6. Planning: every code pair of each evaluation episode in one batch; robust_choice: argmax min.
 
 Deviations from the paper and the reference code (one line each; the reasons on the docs page):
  - Both decoders keep a key-value cache while planning (reference: the window recomputed per step).
@@ -85,7 +85,7 @@ class Args:
     eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
                                  "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
-    threads: int = arg(0, "torch CPU threads (0: torch's default)")
+    threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
 
 # ------------------------------------------------- networks ---------------------------------------
@@ -431,9 +431,9 @@ def learning_rate(step, args):
 
 # ------------------------------------------------- planning ---------------------------------------
 class Planner:
-    """The robust planner as a policy: `reset()` before an episode, `planner(obs) -> action` every
-    step. After each call, `last_scores` (2^n_pi, 2^n_w) holds the candidates' scores and
-    `last_plan` their rollouts."""
+    """The robust planner as a policy: `reset()` before an episode (or a batch of E episodes run in
+    step), `planner(obs) -> action` every step. After each call, `last_scores` (E, 2^n_pi, 2^n_w)
+    holds the candidates' scores and `last_plan` their rollouts."""
 
     def __init__(self, model, args, action_space=None, device="cpu"):
         self.model, self.args, self.space, self.device = model, args, action_space, device
@@ -450,30 +450,33 @@ class Planner:
 
     @torch.no_grad()
     def rollout(self, obs_hist, act_hist, obs, horizon):
-        """Real context (T, N), (T, M) and the current state (N,) -> scores (P, W), actions (R, h,
-        M), states (R, h + 1, N) of every candidate R = P * W over h = `horizon` steps. Each decoder
-        keeps a key-value cache: one token per call."""
+        """Real contexts (E, T, N), (E, T, M) and current states (E, N) of E episodes in env units ->
+        scores (E, P, W), actions (E, R, h, M), states (E, R, h + 1, N) of every candidate R = P * W
+        over h = `horizon` steps. Each decoder keeps a key-value cache: one token per call."""
         m, args = self.model, self.args
-        P, W = len(self.policy_codes), len(self.world_codes)
+        P, W, E = len(self.policy_codes), len(self.world_codes), len(obs)
         R = P * W
-        off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
-        obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
-        prefix = lambda dec, rows: torch.cat([dec.embed(obs_n[None, :-1], act_n[None]),
-                                              dec.embed(obs_n[None, -1:])], 1).expand(rows, -1, -1)
-        # The real prefix s_0, a_0, ..., s_c once per latent code (rows i * W and j of the
-        # candidates), then handed to the candidates: policy code r // W, world code r % W.
-        hp, cache_p = m.policy_dec(prefix(m.policy_dec, P), 0, off_pi[::W],
-                                   KVCache(m.policy_dec, P))
-        _, cache_w = m.world_dec(prefix(m.world_dec, W), 0, off_w[:W], KVCache(m.world_dec, W))
-        rows = torch.arange(R, device=self.device)
-        hp, cache_p, cache_w = hp[rows // W], cache_p.rows(rows // W), cache_w.rows(rows % W)
+        codes = self.policy_codes.to(self.device), self.world_codes.to(self.device)
+        off_p = m.latent_offset(codes[0], "policy").repeat(E, 1, 1)  # row e * P + i: episode e, code i
+        off_w = m.latent_offset(codes[1], "world").repeat(E, 1, 1)  # row e * W + j
+        obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[:, None]], 1), act_hist)
+        prefix = lambda dec, n: torch.cat([dec.embed(obs_n[:, :-1], act_n),
+                                           dec.embed(obs_n[:, -1:])], 1).repeat_interleave(n, 0)
+        # The real prefix s_0, a_0, ..., s_c once per episode and latent code, then handed to the
+        # candidates: row e * R + r has episode e, policy code r // W and world code r % W.
+        hp, cache_p = m.policy_dec(prefix(m.policy_dec, P), 0, off_p, KVCache(m.policy_dec, E * P))
+        _, cache_w = m.world_dec(prefix(m.world_dec, W), 0, off_w, KVCache(m.world_dec, E * W))
+        rows = torch.arange(E * R, device=self.device)
+        pol, wor = rows // R * P + rows % R // W, rows // R * W + rows % W
+        hp, cache_p, cache_w = hp[pol], cache_p.rows(pol), cache_w.rows(wor)
+        off_p, off_w = off_p[pol], off_w[wor]
         # Alternate the decoders: the policy decoder proposes a_t, the world decoder answers with
         # s_{t+1}, r_t and V_t; each new token is one cached position per candidate.
-        state = obs_n[-1].expand(R, -1)
-        rewards = torch.zeros(R, horizon + 1, device=self.device)
+        state = obs_n[:, -1].repeat_interleave(R, 0)
+        rewards = torch.zeros(E * R, horizon + 1, device=self.device)
         acts, states = [], [state]
         for t in range(horizon):
-            action = m.action_head(hp[:, -1])  # (R, M) z-scored a_t
+            action = m.action_head(hp[:, -1])  # (E R, M) z-scored a_t
             tokens = m.world_dec.embed(act=action[:, None])
             if t:  # s_t is new to the world decoder as well
                 tokens = torch.cat([m.world_dec.embed(state[:, None]), tokens], 1)
@@ -488,73 +491,68 @@ class Planner:
             if t < horizon - 1:
                 new_p = torch.cat([m.policy_dec.embed(act=action[:, None]),
                                    m.policy_dec.embed(state[:, None])], 1)
-                hp, _ = m.policy_dec(new_p, cache_p.n, off_pi, cache_p)
-        # score = sum_t gamma^t r_t + gamma^h V, as a (policy code, world code) matrix
-        scores = plan_score(rewards, args.gamma).view(len(self.policy_codes), len(self.world_codes))
-        actions = torch.stack(acts, 1) * m.act_std + m.act_mean
-        states = torch.stack(states, 1) * m.obs_std + m.obs_mean
+                hp, _ = m.policy_dec(new_p, cache_p.n, off_p, cache_p)
+        # score = sum_t gamma^t r_t + gamma^h V, as a (policy code, world code) matrix per episode
+        scores = plan_score(rewards, args.gamma).view(E, P, W)
+        actions = (torch.stack(acts, 1) * m.act_std + m.act_mean).unflatten(0, (E, R))
+        states = (torch.stack(states, 1) * m.obs_std + m.obs_mean).unflatten(0, (E, R))
         return scores, actions, states
 
     @torch.no_grad()
     def __call__(self, obs, steps_left=None):
-        """The action for `obs`; with `steps_left` (steps until the episode ends, this one included)
-        the plan stops at the episode's end: horizon min(H, steps_left), as the authors'."""
-        args = self.args
+        """The action for `obs` (N,), or actions (E, M) for the states (E, N) of E episodes run in
+        step; with `steps_left` (steps until the episode ends, this one included) the plan stops at
+        the episode's end: horizon min(H, steps_left), as the authors'."""
+        args, single = self.args, np.ndim(obs) == 1
         horizon = args.horizon if steps_left is None else max(1, min(args.horizon, steps_left))
-        hist = self.history[-args.context:]
-        obs_t = torch.as_tensor(np.asarray(obs, np.float32).reshape(-1), device=self.device)
-        obs_hist = obs_t.new_zeros(0, self.model.obs_dim)
-        act_hist = obs_t.new_zeros(0, self.model.act_dim)
-        if hist:  # the last `context` real transitions
-            obs_hist = torch.stack([h[0] for h in hist])
-            act_hist = torch.stack([h[1] for h in hist])
+        obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=self.device).reshape(-1, self.model.obs_dim)
+        hist, E = self.history[-args.context:], len(obs_t)  # the last `context` real transitions
+        obs_hist = torch.stack([h[0] for h in hist], 1) if hist else obs_t.new_zeros(E, 0, self.model.obs_dim)
+        act_hist = torch.stack([h[1] for h in hist], 1) if hist else obs_t.new_zeros(E, 0, self.model.act_dim)
         scores, actions, states = self.rollout(obs_hist, act_hist, obs_t, horizon)
         # the robust choice: the policy code whose worst world code scores best
-        i = robust_choice(scores, args.aggregate)
+        first = torch.tensor([robust_choice(s, args.aggregate) * len(self.world_codes) for s in scores],
+                             device=self.device)  # each episode's chosen policy code's first row
         self.last_scores, self.last_plan = scores, (actions, states)
-        action = actions[i * len(self.world_codes), 0]  # the first action: the policy code's only
+        action = actions[torch.arange(E, device=self.device), first, 0]  # the policy code's only first action
         if self.space is not None:
             action = action.clamp(torch.as_tensor(self.space.low, device=self.device),
                                   torch.as_tensor(self.space.high, device=self.device))
         self.history.append((obs_t, action))
-        return action.cpu().numpy().astype(np.float32)
+        return action.cpu().numpy().astype(np.float32)[0 if single else slice(None)]
 
 
-def evaluate(planner, env_id, episodes, every=30.0):
-    """Returns (returns, crashed/terminated per episode, env steps). CarFollowing-v0 follows the
+def evaluate(planner, env_id, episodes, batch=50, every=30.0):
+    """Returns (returns, crashed/terminated per episode, env steps). The episodes run in batches of
+    `batch` env copies in step, the live ones planned together. CarFollowing-v0 follows the
     planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
     seeded 10_000 + i. A progress line at least every `every` seconds."""
-    steps, length = [0], episode_length(envs.make_env(env_id))
-    start = last = time.time()
-
-    def policy(obs):
-        steps[0] += 1
-        return planner(obs, None if length is None else length - len(planner.history))
-
-    def report(returns, crashed):  # episodes done, the running return and crash rate, the time left
-        nonlocal last
-        if time.time() - last >= every and len(returns) < episodes:
-            last = time.time()
-            left = (last - start) / len(returns) * (episodes - len(returns))
-            print(f"evaluation: {len(returns)}/{episodes} episodes | return {np.mean(returns):.2f} | crash rate "
-                  f"{np.mean(crashed):.2f} | about {left / 60:.1f} min left", flush=True)
-
-    policy.reset = planner.reset
-    if env_id == "CarFollowing-v0":
-        returns, crashed = envs.car_following_protocol(policy, episodes, report)
-        return returns, crashed, steps[0]
-    env, returns, crashed = envs.make_env(env_id), [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=10_000 + i)
+    copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]
+    car, length = env_id == "CarFollowing-v0", episode_length(copies[0])
+    returns, crashed, steps, start, last = [], [], 0, time.time(), time.time()
+    for first in range(0, episodes, len(copies)):
+        group = copies[:episodes - first]
+        obs = [(env.reset(seed=i, options={"lead_stops": i % 2 == 0}) if car else
+                env.reset(seed=10_000 + i))[0] for i, env in enumerate(group, first)]
+        total, ended, live, t = [0.0] * len(group), [False] * len(group), list(range(len(group))), 0
         planner.reset()
-        total, done = 0.0, False
-        while not done:
-            obs, r, terminated, truncated, _ = env.step(policy(obs))
-            total, done = total + float(r), terminated or truncated
-        returns.append(total)
-        crashed.append(bool(terminated))
-        report(returns, crashed)
-    return returns, crashed, steps[0]
+        while live:
+            steps_left = None if length is None else length - t
+            for k, action in zip(list(live), planner(np.stack([obs[k] for k in live]), steps_left)):
+                obs[k], r, ended[k], truncated, _ = group[k].step(action)
+                total[k], steps = total[k] + float(r), steps + 1
+                if ended[k] or truncated:  # the episode leaves the batch, its rows the history
+                    rows = [i for i, j in enumerate(live) if j != k]
+                    planner.history = [(o[rows], a[rows]) for o, a in planner.history]
+                    live.remove(k)
+            t += 1
+            if time.time() - last >= every and live:  # never silent for long; share: of the steps
+                last, share = time.time(), (first + len(group) * t / length if length else first) / episodes
+                print(f"evaluation: {first + len(group) - len(live)}/{episodes} episodes done, {steps} env "
+                      f"steps" + (f" | about {(last - start) * (1 / share - 1) / 60:.1f} min left" if share else ""),
+                      flush=True)
+        returns, crashed = returns + total, crashed + [bool(e) for e in ended]
+    return returns, crashed, steps
 
 
 # ------------------------------------------------- main -------------------------------------------

@@ -13,7 +13,7 @@ Implementation details:
  4. GPT (nanoGPT): pre-LN blocks, learned positions, causal attention that hides every value token.
  5. Loss: teacher-forced cross-entropy per token, actions weighted 5; AdamW, warm-up, cosine decay.
  6. Context: at most --max-tokens (512); planning keeps the last --context transitions.
- 7. Decoding batched over beams with a key-value cache written in place (`Cache`).
+ 7. Decoding batched over beams and episodes, a key-value cache written in place (`Cache`).
  8. Planner.plan (offline RL): expand beams, top-p actions, expected r and V, best discounted sum.
  9. Planner.imitate (imitation, goal reaching): likelihood beam search; goal tokens come first.
 
@@ -97,7 +97,7 @@ class Args:
     eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
                                  "folder, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
-    threads: int = arg(0, "torch CPU threads (0: torch's default)")
+    threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
 
 # ------------------------------------------------- the GPT ----------------------------------------
@@ -247,8 +247,7 @@ class Cache:
 
 # ------------------------------------------------- tokens -----------------------------------------
 def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
-    episode)."""
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at an episode's last step)."""
     values, running = np.zeros(len(rewards), np.float64), 0.0
     for t in reversed(range(len(rewards))):
         values[t] = running
@@ -299,8 +298,7 @@ class Discretizer:
     @classmethod
     def from_state_dict(cls, state):
         self = cls.__new__(cls)
-        self.edges = state["edges"].numpy()
-        self.n_bins = self.edges.shape[1] - 1
+        self.edges, self.n_bins = state["edges"].numpy(), state["edges"].shape[1] - 1
         self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])
         return self
 
@@ -325,8 +323,7 @@ def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
 
 
 def token_weights(obs_dim, act_dim, action_weight):
-    """Loss weight per position within a transition: states 1, actions `action_weight`, reward 1,
-    value 1."""
+    """Loss weight per position in a transition: states 1, actions `action_weight`, r 1, V 1."""
     return np.array([1.0] * obs_dim + [action_weight] * act_dim + [1.0, 1.0], np.float32)
 
 
@@ -400,31 +397,35 @@ def episode_length(env):
 
 @torch.no_grad()
 def beam_search(step, logits, cache, n_tokens, beam_width, placeholders=()):
-    """Likelihood beam search: the `beam_width` most likely continuations of `n_tokens` tokens.
+    """Likelihood beam search: per episode the `beam_width` likeliest continuations of `n_tokens`.
 
-    `step(tokens (B,), cache) -> logits (B, n_bins)` feeds one token per beam; `logits` (1, n_bins)
-    is the prediction for the first new token and `cache` holds the prefix. Tokens at the offsets
-    `placeholders` (value tokens: no query sees them) are fed as bin 0, unscored and unbranched.
-    Returns tokens (beams, n_tokens) sorted by log-likelihood, and those log-likelihoods."""
-    logp_sum = torch.zeros(1, device=logits.device)
-    seqs = torch.zeros(1, 0, dtype=torch.long, device=logits.device)
+    `step(tokens (rows,), cache) -> logits (rows, n_bins)` feeds one token per row; row k * E + e is
+    beam k of episode e. `logits` (E, n_bins) is the prediction for each episode's first new token
+    and `cache` holds the prefixes. Tokens at the offsets `placeholders` (value tokens: no query
+    sees them) are fed as bin 0, unscored and unbranched. Returns tokens (E, beams, n_tokens)
+    sorted by log-likelihood, and those log-likelihoods (E, beams)."""
+    (E, n_bins), episode = logits.shape, torch.arange(len(logits), device=logits.device)
+    logp_sum = torch.zeros(1, E, device=logits.device)  # (beams, E)
+    seqs = torch.zeros(1, E, 0, dtype=torch.long, device=logits.device)
     for i in range(n_tokens):
         if i in placeholders:
-            token = torch.zeros(len(seqs), dtype=torch.long, device=logits.device)
+            token = torch.zeros(seqs.shape[:2], dtype=torch.long, device=logits.device)
         else:
-            candidates = logp_sum[:, None] + logits.log_softmax(-1)  # (beams, n_bins)
-            logp_sum, flat = candidates.flatten().topk(min(beam_width, candidates.numel()))
-            parent, token = flat // candidates.shape[1], flat % candidates.shape[1]
-            seqs = seqs[parent]
-            cache.keep(parent, n_tokens - i)
-        seqs = torch.cat([seqs, token[:, None]], 1)
+            candidates = logp_sum[..., None] + logits.log_softmax(-1).view(-1, E, n_bins)
+            flat = candidates.transpose(0, 1).flatten(1)  # (E, beams * n_bins): per episode
+            logp_sum, best = flat.topk(min(beam_width, flat.shape[1]))
+            parent, token, logp_sum = (best // n_bins).T, (best % n_bins).T, logp_sum.T
+            seqs = seqs[parent, episode]
+            cache.keep((parent * E + episode).flatten(), n_tokens - i)
+        seqs = torch.cat([seqs, token[..., None]], 2)
         if i < n_tokens - 1:
-            logits = step(token, cache)
-    return seqs, logp_sum
+            logits = step(token.flatten(), cache)
+    return seqs.transpose(0, 1), logp_sum.T
 
 
 class Planner:
-    """Decodes plans from a trained GPT with a key-value cache; one instance per evaluation run."""
+    """Decodes plans from a trained GPT with a key-value cache, for E episodes run in step (row
+    k * E + e of every search is beam k of episode e); one instance per evaluation run."""
 
     def __init__(self, model, disc, args, obs_dim, act_dim, device):
         self.model, self.disc, self.args, self.device = model, disc, args, device
@@ -435,63 +436,61 @@ class Planner:
         """Feed one new token per row at the cache's next position."""
         return self.model(tokens[:, None], cache.next, cache)[:, -1]
 
-    def prefix(self, context, obs, goal=None):
-        """Run the goal, the real context (earlier transitions as bins) and the current state into a
-        one-row cache; returns (logits of the next token (1, n_bins), cache)."""
-        bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
-        x = torch.as_tensor(bins, device=self.device)[None]
-        cache = Cache(self.model, 1, x.shape[1] + (0 if goal is None else len(goal)))
-        if goal is not None:
-            goal_bins = self.disc.encode(goal, dims=range(len(goal)))
-            self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device)[None], cache)
+    def prefix(self, contexts, obs, goals=None):
+        """Run the goals (E, G), each episode's real context (earlier transitions as bins, the same
+        number in every episode) and current state (E, N) into a cache of E rows; returns (logits
+        of the next token (E, n_bins), cache)."""
+        states = self.disc.encode(obs, dims=range(self.obs_dim))
+        bins = np.stack([np.concatenate(list(c) + [s]) for c, s in zip(contexts, states)])
+        x = torch.as_tensor(bins, device=self.device)
+        cache = Cache(self.model, len(x), x.shape[1] + (0 if goals is None else goals.shape[1]))
+        if goals is not None:
+            goal_bins = self.disc.encode(goals, dims=range(goals.shape[1]))
+            self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device), cache)
         return self.model(x, 0, cache)[:, -1], cache
 
     def context_entry(self, obs, action, reward):
         """The bins of a real transition for the context (its value token is a placeholder the model
         never sees)."""
-        rv = self.disc.encode(np.array([reward]), dims=[self.D - 2])
-        action = np.asarray(action, np.float64).reshape(-1)
-        act_dims = range(self.obs_dim, self.obs_dim + self.act_dim)
-        return np.concatenate([self.disc.encode(obs, dims=range(self.obs_dim)),
-                               self.disc.encode(action, dims=act_dims), rv, [self.value_bin0]])
+        row = np.concatenate([obs, np.asarray(action, np.float64).reshape(-1), [reward]])
+        return np.append(self.disc.encode(row, dims=range(self.D - 1)), self.value_bin0)
 
     @torch.no_grad()
-    def imitate(self, context, obs, goal=None, horizon=None):
-        """Imitation / goal reaching: the first action of the most likely trajectory of `horizon`
-        transitions (default --horizon) after the prefix, by beam search over its action, reward
-        and state tokens (`--decode beam`), or action tokens sampled one by one after the inverse
-        top-p cut (`--decode sample`)."""
-        logits, cache = self.prefix(context, obs, goal)
+    def imitate(self, contexts, obs, goals=None, horizon=None):
+        """Imitation / goal reaching: per episode the first action (E, act_dim) of the likeliest
+        trajectory of `horizon` transitions (default --horizon) after the prefix, by beam search
+        over its action, reward and state tokens (`--decode beam`), or action tokens sampled one by
+        one after the inverse top-p cut (`--decode sample`)."""
+        logits, cache = self.prefix(contexts, obs, goals)
         if self.args.decode == "beam":  # a, r, V, s', ..., a, r, V: every token but the last state
             n = (horizon or self.args.horizon) * self.D - self.obs_dim
             values = range(self.act_dim + 1, n, self.D)
             seqs, _ = beam_search(self.step, logits, cache, n, self.args.beam_width, values)
-            return seqs[0, :self.act_dim].cpu().numpy()
+            return seqs[:, 0, :self.act_dim].cpu().numpy()
         tokens = []
         for i in range(self.act_dim):
-            probs = filter_cdf(logits, self.args.cdf_act).softmax(-1)
-            tokens.append(torch.multinomial(probs, 1)[:, 0])
+            tokens.append(torch.multinomial(filter_cdf(logits, self.args.cdf_act).softmax(-1), 1)[:, 0])
             if i < self.act_dim - 1:
                 logits = self.step(tokens[-1], cache)
-        return torch.cat(tokens).cpu().numpy()
+        return torch.stack(tokens, 1).cpu().numpy()
 
     @torch.no_grad()
-    def plan(self, context, obs, horizon=None):
-        """Offline RL (the reference's `beam_plan`): the first action's bins of the best beam, after
-        planning `horizon` transitions (default --horizon; evaluate() stops at the episode end)."""
+    def plan(self, contexts, obs, horizon=None):
+        """Offline RL (the reference's `beam_plan`): per episode the first action's bins (E,
+        act_dim) of the best beam, after planning `horizon` transitions (default --horizon;
+        evaluate() stops at the episode end)."""
         args = self.args
         H = horizon or args.horizon
-        logits, cache = self.prefix(context, obs)
-        rewards = torch.zeros(1, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
-        actions = torch.zeros(1, 0, dtype=torch.long, device=self.device)
-        centers = torch.as_tensor(self.disc.centers[-2:], dtype=torch.float32,
-                                  device=self.device)  # bin midpoints of r and V
+        logits, cache = self.prefix(contexts, obs)
+        E, episode = len(logits), torch.arange(len(logits), device=self.device)
+        rewards = torch.zeros(E, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
+        actions = torch.zeros(E, 0, dtype=torch.long, device=self.device)
+        centers = torch.tensor(self.disc.centers[-2:], device=self.device).float()  # r's, V's bins
         for t in range(H):
-            beams = len(logits)  # 1 (the prefix) at t = 0, then beam_width
-            index = torch.arange(beams, device=self.device).repeat(args.beam_width * args.n_expand
-                                                                   // beams)
+            R = len(logits)  # E (the prefixes) at t = 0, then beam_width * E
+            index = torch.arange(R, device=self.device).repeat(args.beam_width * args.n_expand * E // R)
             logits, rewards, actions = logits[index], rewards[index], actions[index]
-            cache.push(len(index), self.act_dim + 2)  # child b extends beam b % beams: no copy
+            cache.push(len(index), self.act_dim + 2)  # child b extends row b % R: no copy
             for _ in range(self.act_dim):  # sample action tokens after the inverse top-p cut
                 token = torch.multinomial(filter_cdf(logits, args.cdf_act).softmax(-1), 1)[:, 0]
                 actions = torch.cat([actions, token[:, None]], 1)
@@ -503,13 +502,14 @@ class Planner:
                 if d == 0 or t < H - 1:  # the last value's output (the next state's first token) is never used
                     logits = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
-            keep = plan_score(rewards, args.gamma).topk(args.beam_width).indices
+            scores = plan_score(rewards, args.gamma).view(-1, E)  # (candidates, E)
+            keep = (scores.topk(args.beam_width, 0).indices * E + episode).flatten()  # per episode
             logits, rewards, actions = logits[keep], rewards[keep], actions[keep]
             if t < H - 1:
                 cache.keep(keep, (H - t) * self.D)  # the survivors' keys, gathered once per step
                 for _ in range(self.obs_dim):  # the next state, greedily
                     logits = self.step(logits.argmax(-1), cache)
-        best = plan_score(rewards, args.gamma).argmax()
+        best = plan_score(rewards, args.gamma).view(-1, E).argmax(0) * E + episode
         return actions[best, :self.act_dim].cpu().numpy()
 
 
@@ -561,39 +561,47 @@ def to_env_action(bins, disc, dims, space):
     return np.clip(disc.decode(bins, dims=dims), space.low, space.high).astype(space.dtype)
 
 
-def evaluate(planner, env_id, args, obs_dim, goal_dims=None, every=30.0):
-    """Returns per-episode returns and successes, and the number of env steps. CarFollowing-v0
-    follows the planners' protocol (episode i seeded with i, the lead stops iff i is even); other
-    envs are seeded 10_000 + i. A progress line at least every `every` seconds."""
-    env = envs.make_env(env_id)
-    space, dims = env.action_space, list(range(obs_dim, obs_dim + planner.act_dim))
-    returns, successes, n_steps, length = [], [], 0, episode_length(env)
-    start = last = time.time()
-    for i in range(args.eval_episodes):
-        if env_id == "CarFollowing-v0":
-            obs, info = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
-        else:
-            obs, info = env.reset(seed=10_000 + i)
-        context, total, done, t = [], 0.0, False, 0
-        while not done:
+def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.0):
+    """Returns per-episode returns and successes, and the number of env steps. The episodes run in
+    batches of `batch` env copies in step, the live ones planned together. CarFollowing-v0 follows
+    the planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
+    seeded 10_000 + i. A progress line at least every `every` seconds."""
+    episodes, car = args.eval_episodes, env_id == "CarFollowing-v0"
+    dims = range(obs_dim, obs_dim + planner.act_dim)  # the action's tokens
+    copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]
+    space, length = copies[0].action_space, episode_length(copies[0])
+    returns, successes, n_steps, start, last = [], [], 0, time.time(), time.time()
+    for first in range(0, episodes, len(copies)):
+        group = copies[:episodes - first]
+        obs = [(env.reset(seed=i, options={"lead_stops": i % 2 == 0}) if car else
+                env.reset(seed=10_000 + i))[0] for i, env in enumerate(group, first)]
+        contexts, total, success = [[] for _ in group], [0.0] * len(group), [np.nan] * len(group)
+        live, t = list(range(len(group))), 0
+        while live:
             horizon = length and min(args.horizon, length - t)  # plans stop at the episode's end
+            state = np.stack([obs[k] for k in live])
+            context = [contexts[k][-args.context:] for k in live]
             if goal_dims is not None:  # goal reaching: the goal leaves the state for the prefix
-                state, goal = np.delete(obs, goal_dims), obs[list(goal_dims)]
-                bins = planner.imitate(context[-args.context:], state, goal, horizon)
+                state, goals = np.delete(state, goal_dims, 1), state[:, list(goal_dims)]
+                bins = planner.imitate(context, state, goals, horizon)
             else:
-                state = obs
                 decode = planner.plan if args.task == "offline_rl" else planner.imitate
-                bins = decode(context[-args.context:], obs, horizon=horizon)
-            action = to_env_action(bins, planner.disc, dims, space)
-            obs, reward, terminated, truncated, info = env.step(action)
-            context.append(planner.context_entry(state, action, reward))
-            total, done, n_steps, t = total + reward, terminated or truncated, n_steps + 1, t + 1
-        returns.append(total)
-        successes.append(float(info["success"]) if "success" in info else float("nan"))  # NaN: none
-        if time.time() - last >= every and i + 1 < args.eval_episodes:  # never silent for long
-            last, left = time.time(), (time.time() - start) / (i + 1) * (args.eval_episodes - i - 1)
-            print(f"evaluation: {i + 1}/{args.eval_episodes} episodes | return {np.mean(returns):.2f} | "
-                  f"about {left / 60:.1f} min left", flush=True)
+                bins = decode(context, state, horizon=horizon)
+            for k, s, b in zip(list(live), state, bins):
+                action = to_env_action(b, planner.disc, dims, space)
+                obs[k], reward, terminated, truncated, info = group[k].step(action)
+                contexts[k].append(planner.context_entry(s, action, reward))
+                total[k], n_steps = total[k] + reward, n_steps + 1
+                if terminated or truncated:  # the episode leaves the batch
+                    live.remove(k)
+                    success[k] = float(info.get("success", np.nan))  # NaN: the env has none
+            t += 1
+            if time.time() - last >= every and live:  # never silent for long; share: of the steps
+                last, share = time.time(), (first + len(group) * t / length if length else first) / episodes
+                print(f"evaluation: {first + len(group) - len(live)}/{episodes} episodes done, {n_steps} env "
+                      f"steps" + (f" | about {(last - start) * (1 / share - 1) / 60:.1f} min left" if share else ""),
+                      flush=True)
+        returns, successes = returns + total, successes + success
     return returns, successes, n_steps
 
 
@@ -627,18 +635,14 @@ def main(args):
     integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
     goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
     disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
-    windows = Windows(episodes, disc, length, goals)
-    trained = length  # --eval-only may plan shorter than the model's windows
-    if args.eval_only:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
-        trained = saved["context"] + saved["horizon"]
+    state = torch.load(args.resume, map_location=device, weights_only=True) if args.resume else None
+    trained = state["args"]["context"] + state["args"]["horizon"] if args.eval_only else length
     model = GPT(D, args.n_bins, trained * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
                 goal_dim=len(goal_dims) if goal_dims else 0).to(device)
     opt = make_optimizer(model, args)
     weights = torch.as_tensor(token_weights(obs_dim, act_dim, args.action_weight), device=device)
     step = 0
     if args.resume:
-        state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
         disc, step = Discretizer.from_state_dict(state["disc"]), state["step"]
         if not args.eval_only:  # a weights-only checkpoint has no optimiser or generator states
@@ -646,11 +650,10 @@ def main(args):
             rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
             random.setstate(state["rng"]["python"])
-        windows = Windows(episodes, disc, length, goals)
+    windows = Windows(episodes, disc, length, goals)  # after --resume: the checkpoint's bins
 
-    dataset = args.dataset.replace("/", "_")
-    run_dir = args.run_dir or f"runs/trajectory_transformer__{dataset}__{args.seed}__" \
-                              f"{int(time.time())}"
+    name = args.dataset.replace("/", "_")
+    run_dir = args.run_dir or f"runs/trajectory_transformer__{name}__{args.seed}__{time.time():.0f}"
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
@@ -661,8 +664,7 @@ def main(args):
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
     csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
-    fields = ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"]
-    log = csv.DictWriter(csv_file, fields)
+    log = csv.DictWriter(csv_file, ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"])
     if csv_file.tell() == 0:
         log.writeheader()
     print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
@@ -706,12 +708,10 @@ def main(args):
             returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
         result.update(eval_return=float(np.mean(returns)), eval_success=float(np.mean(successes)),
                       eval_seconds=time.time() - t0, eval_episodes=len(returns), eval_steps=n_steps)
-        log.writerow({"step": step, "eval_return": result["eval_return"],
-                      "eval_success": result["eval_success"]})
+        log.writerow({"step": step, **{k: result[k] for k in ("eval_return", "eval_success")}})
         writer.add_scalar("charts/eval_return", result["eval_return"], step)
         shown = "" if np.isnan(result["eval_success"]) else f" | success {result['eval_success']:.2f}"
-        print(f"evaluation over {args.eval_episodes} episodes: return {result['eval_return']:.2f}"
-              + shown, flush=True)
+        print(f"evaluation over {len(returns)} episodes: return {np.mean(returns):.2f}{shown}", flush=True)
     writer.close()
     csv_file.close()
     return result

@@ -99,7 +99,7 @@ class Args:
     eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model, no training; unset "
                                  "settings are the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/transdreamer__{env}__{seed}__{time})")
-    threads: int = arg(0, "torch CPU threads (0: torch's default)")
+    threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
 
 # ------------------------------------------------- networks ---------------------------------------

@@ -37,12 +37,13 @@ class RecomputePlanner(splt.Planner):
 
     @torch.no_grad()
     def rollout(self, obs_hist, act_hist, obs, horizon):
-        m = self.model
+        m, E = self.model, len(obs)
         R = len(self.z_pi)
-        off_pi, off_w = m.latent_offset(self.z_pi, "policy"), m.latent_offset(self.z_w, "world")
-        obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[None]]), act_hist)
-        obs_seq, act_seq = obs_n[None].expand(R, -1, -1), act_n[None].expand(R, -1, -1)
-        rewards = torch.zeros(R, horizon + 1)
+        off_pi = m.latent_offset(self.z_pi, "policy").repeat(E, 1, 1)  # row e * R + r: episode e, candidate r
+        off_w = m.latent_offset(self.z_w, "world").repeat(E, 1, 1)
+        obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[:, None]], 1), act_hist)
+        obs_seq, act_seq = obs_n.repeat_interleave(R, 0), act_n.repeat_interleave(R, 0)
+        rewards = torch.zeros(E * R, horizon + 1)
         acts, states = [], [obs_seq[:, -1]]
         for t in range(horizon):
             tokens = lambda dec: torch.cat([dec.embed(obs_seq[:, :-1], act_seq), dec.embed(obs_seq[:, -1:])], 1)
@@ -56,8 +57,9 @@ class RecomputePlanner(splt.Planner):
             obs_seq = torch.cat([obs_seq, ((nxt - m.obs_mean) / m.obs_std)[:, None]], 1)
             acts.append(action)
             states.append(obs_seq[:, -1])
-        scores = splt.plan_score(rewards, self.args.gamma).view(len(self.policy_codes), len(self.world_codes))
-        return scores, torch.stack(acts, 1) * m.act_std + m.act_mean, torch.stack(states, 1) * m.obs_std + m.obs_mean
+        scores = splt.plan_score(rewards, self.args.gamma).view(E, len(self.policy_codes), len(self.world_codes))
+        actions = (torch.stack(acts, 1) * m.act_std + m.act_mean).unflatten(0, (E, R))
+        return scores, actions, (torch.stack(states, 1) * m.obs_std + m.obs_mean).unflatten(0, (E, R))
 
 
 def time_planner(planner, n_steps=200):

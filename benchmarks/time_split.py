@@ -7,7 +7,8 @@ a call's time counts for its label less the time of the wrapped calls inside it 
 counts as evaluation). The world-model agents: 3,000 steps of HiddenOrderBalls-v0 (2 balls), 1,500 of them random
 prefill, 100 pretraining updates, then one update per 5 steps, and one 50-episode evaluation at the end. The
 planners: 300 updates and 10 evaluation episodes of CarFollowing-v0 (the Trajectory Transformer at beam 32).
-Prints one table (seconds and share of the run); --update-docs writes it to docs/time_split.md.
+Prints one table (seconds and share of the run); --update-docs writes it to docs/time_split.md, where the rows
+of agents not run keep their earlier figures.
 """
 
 import argparse
@@ -111,17 +112,19 @@ def main():
     if set(flags.agents) - set(FLAGS):
         parser.error(f"unknown agent {sorted(set(flags.agents) - set(FLAGS))}: choose from {', '.join(FLAGS)}")
     columns = LABELS + ["the rest"]
-    lines = ["| agent | " + " | ".join(columns) + " | run |", "| --- " * (len(columns) + 2) + "|"]
+    header = ["| agent | " + " | ".join(columns) + " | run |", "| --- " * (len(columns) + 2) + "|"]
+    rows = {}
     for name in flags.agents or list(FLAGS):
         seconds, total = measure(name)
         cells = [f"{seconds[c]:.1f} s ({100 * seconds[c] / total:.0f}%)" if c in seconds else "-" for c in columns]
-        lines.append(f"| {name}.py | " + " | ".join(cells) + f" | {total:.1f} s |")
-        print(lines[-1], flush=True)
-    table = "\n".join(lines)
-    print(f"\n{table}\n(one torch thread; {' '.join(sys.argv[1:]) or 'all agents'})")
-    out = os.path.join("runs", "time_split.md")
+        rows[name] = f"| {name}.py | " + " | ".join(cells) + f" | {total:.1f} s |"
+        print(rows[name], flush=True)
+    print("\n" + "\n".join(header + list(rows.values())) + f"\n(one torch thread; {' '.join(sys.argv[1:]) or 'all'})")
     os.makedirs("runs", exist_ok=True)
-    for path in [out] + ([os.path.join("docs", "time_split.md")] if flags.update_docs else []):
+    for path in [os.path.join("runs", "time_split.md")] + [os.path.join("docs", "time_split.md")] * flags.update_docs:
+        old = open(path).read().splitlines() if os.path.isfile(path) else []  # its other agents' rows stay
+        kept = {line.split(" | ")[0][2:-3]: line for line in old if line.split(" | ")[0][2:-3] in FLAGS}
+        table = "\n".join(header + [{**kept, **rows}[n] for n in FLAGS if n in {**kept, **rows}])
         with open(path, "w") as f:
             f.write(f"Measured by `python benchmarks/time_split.py` (one torch thread).\n\n{table}\n")
         print(f"wrote {path}")

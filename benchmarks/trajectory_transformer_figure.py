@@ -60,7 +60,7 @@ def main(path):
         def policy(obs):
             t0 = time.perf_counter()
             horizon = min(args.horizon, length - len(context))  # the plan stops at the episode's end
-            bins = decode(context[-args.context:], obs, horizon=horizon)
+            bins = decode([context[-args.context:]], obs[None], horizon=horizon)[0]  # one episode
             seconds.append(time.perf_counter() - t0)
             return tt.to_env_action(bins, planner.disc, [4], space)
 

@@ -1,6 +1,7 @@
 """Trajectory Transformer planning speed at the paper's Hopper settings, against what the hardware allows.
 
     python benchmarks/trajectory_transformer_speed.py [--calls 3] [--threads 2] [--profile] [--against FILE]
+    python benchmarks/trajectory_transformer_speed.py --evaluation [--threads 2]  # batched evaluation
 
 11-d state, 3-d action (16 tokens per transition), the paper's GPT (4 layers, 4 heads, 128-d, 100 bins), beam
 128, expansion 2, horizon 15, 5 context transitions. Weights are untrained (speed does not depend on them); the
@@ -12,10 +13,13 @@ that attention reads (one query per row reads every key of its row once: bound b
 `--profile` adds the 12 most expensive functions of one plan (cProfile). `--against FILE` imports another version
 of trajectory_transformer.py (e.g. `git show COMMIT:trajectory_transformer.py > /tmp/old.py`), gives its planner the
 same weights, times both in this process, calls alternating, and says whether they plan the same actions.
+`--evaluation` times `tt.evaluate` of the committed checkpoints (CarFollowing-v0 offline RL, beam 128; FourRooms-v0
+goals, sampled), 10 episodes each in one batch against one at a time (`batch=1`), with the same generator.
 """
 
 import argparse
 import cProfile
+import inspect
 import os
 import pstats
 import sys
@@ -24,7 +28,9 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
 import trajectory_transformer as tt  # noqa: E402
 
 AUTHORS_SECONDS = 119  # the authors' beam_plan at these settings, one thread of this CPU (their code, not shipped)
@@ -65,18 +71,53 @@ def machine_rates(threads):
     return gflops, gbps
 
 
+CHECKPOINTS = {"CarFollowing-v0": "trajectory_transformer_car_following_seed0.pt",
+               "FourRooms-v0": "trajectory_transformer_four_rooms_goal_seed0.pt"}
+
+
+def time_evaluation(episodes=10):
+    """Seconds of `tt.evaluate` over `episodes` episodes of each committed checkpoint, batched and one at a time."""
+    for env_id, name in CHECKPOINTS.items():
+        state = torch.load(os.path.join(ROOT, "checkpoints", name), map_location="cpu", weights_only=True)
+        args = tt.Args(**{**state["args"], "eval_episodes": episodes})
+        disc = tt.Discretizer.from_state_dict(state["disc"])
+        goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None
+        D, act_dim = disc.centers.shape[0], 1  # both envs' actions are 1-d
+        obs_dim = D - act_dim - 2
+        model = tt.GPT(D, args.n_bins, (args.context + args.horizon) * D, args.n_layer, args.n_head, args.n_embd,
+                       0.0, goal_dim=len(goal_dims) if goal_dims else 0)
+        model.load_state_dict(state["model"])
+        planner = tt.Planner(model.eval(), disc, args, obs_dim, act_dim, "cpu")
+        seconds, results = {}, {}
+        for batch in (episodes, 1):
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                t0 = time.perf_counter()
+                results[batch] = tt.evaluate(planner, env_id, args, obs_dim, goal_dims, batch=batch, every=1e9)
+                seconds[batch] = time.perf_counter() - t0
+        print(f"| {env_id} ({args.task}, {args.decode if args.task != 'offline_rl' else 'beam'} {args.beam_width}) | "
+              f"{seconds[episodes]:.1f} s | {seconds[1]:.1f} s | {seconds[1] / seconds[episodes]:.2f}x | "
+              f"{np.mean(results[episodes][0]):.2f} / {np.mean(results[1][0]):.2f} |", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--calls", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--against", default="", help="another trajectory_transformer.py to time beside this one")
+    parser.add_argument("--evaluation", action="store_true", help="time batched evaluation instead")
     flags = parser.parse_args()
     if flags.calls < 1 or flags.threads < 1:
         parser.error("--calls and --threads must be at least 1")
     if flags.against and not os.path.isfile(flags.against):
         parser.error(f"--against: no file at {flags.against!r}")
     torch.set_num_threads(flags.threads)
+    if flags.evaluation:
+        print(f"| env (task, search) | 10 episodes in one batch | one at a time | speed-up | mean return, batched / "
+              f"one at a time |  ({flags.threads} torch threads)")
+        print("| --- | --- | --- | --- | --- |")
+        return time_evaluation()
     obs_dim, act_dim = 11, 3
     D = obs_dim + act_dim + 2
     args = tt.Args(horizon=15, context=5, beam_width=128, n_expand=2, n_embd=128, n_layer=4, n_head=4, n_bins=100)
@@ -89,10 +130,10 @@ def main():
     obs = rng.normal(size=obs_dim)
     planner = tt.Planner(model, disc, args, obs_dim, act_dim, "cpu")
     torch.manual_seed(1)
-    planner.plan(context, obs)  # warm-up
+    planner.plan([context], obs[None])  # warm-up
     t0 = time.perf_counter()
     for _ in range(flags.calls):
-        planner.plan(context, obs)
+        planner.plan([context], obs[None])
     seconds = (time.perf_counter() - t0) / flags.calls
     flops, read = plan_cost(args, obs_dim, act_dim)
     gflops, gbps = machine_rates(flags.threads)
@@ -119,7 +160,8 @@ def main():
             for name, p in (("this file", planner), (flags.against, old_planner)):
                 torch.manual_seed(100 + i)  # the same samples for both
                 t0 = time.perf_counter()
-                plans[name].append(p.plan(context, obs).tolist())
+                batched = "contexts" in inspect.signature(p.plan).parameters  # a file before batched planning
+                plans[name].append((p.plan([context], obs[None])[0] if batched else p.plan(context, obs)).tolist())
                 times[name].append(time.perf_counter() - t0)
         new_s, old_s = np.mean(times["this file"]), np.mean(times[flags.against])
         print(f"against {flags.against}: {new_s:.2f} s against {old_s:.2f} s per plan ({old_s / new_s:.2f}x faster), "
@@ -127,7 +169,7 @@ def main():
     if flags.profile:
         profiler = cProfile.Profile()
         profiler.enable()
-        planner.plan(context, obs)
+        planner.plan([context], obs[None])
         profiler.disable()
         pstats.Stats(profiler).sort_stats("tottime").print_stats(12)
 

@@ -162,11 +162,12 @@ def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
         assert action.shape == (1,) and action.dtype == np.float32 and space.contains(action)
         obs, *_ = env.step(action)
     actions, states = planner.last_plan
-    assert planner.last_scores.shape == (8, 4) and actions.shape == (32, 3, 1) and states.shape == (32, 4, 4)
+    assert planner.last_scores.shape == (1, 8, 4) and actions.shape == (1, 32, 3, 1) and states.shape == (1, 32, 4, 4)
+    actions, states = actions[0], states[0]
     # Recompute: teacher-force both decoders over context + plan with each candidate's latent, no cache.
     hist = planner.history[-4:-1]  # the context the last call used
-    obs_seq = torch.cat([torch.stack([h[0] for h in hist])[None].expand(32, -1, -1), states], 1)  # (32, 7, 4)
-    act_seq = torch.cat([torch.stack([h[1] for h in hist])[None].expand(32, -1, -1), actions], 1)  # (32, 6, 1)
+    obs_seq = torch.cat([torch.cat([h[0] for h in hist])[None].expand(32, -1, -1), states], 1)  # (32, 7, 4)
+    act_seq = torch.cat([torch.cat([h[1] for h in hist])[None].expand(32, -1, -1), actions], 1)  # (32, 6, 1)
     obs_n, act_n = model.normalize(obs_seq[:, :-1], act_seq)
     hp = model.policy_dec(model.policy_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_pi, "policy"))[0]
     hw = model.world_dec(model.world_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_w, "world"))[0]
@@ -177,8 +178,38 @@ def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
     # the first action comes from the policy decoder before any world prediction: one per policy code
     torch.testing.assert_close(actions[:, 0].view(8, 4, 1), actions[::4, 0][:, None].expand(8, 4, 1))
     # the executed action is the chosen candidate's first action (clipped to the action space)
-    i = splt.robust_choice(planner.last_scores, "min")
+    i = splt.robust_choice(planner.last_scores[0], "min")
     assert planner.history[-1][1].item() == pytest.approx(float(actions[i * 4, 0].clamp(-1, 1)), abs=1e-6)
+
+
+def test_a_batch_of_episodes_plans_each_as_if_alone():
+    # two episodes at different states with different contexts, planned in one batch: each row's scores, plans and
+    # action equal the same episode planned alone (candidate rows e * R + r never mix episodes)
+    model, _, args = _model()
+    space = envs.CarFollowing().action_space
+    alone, batched = [splt.Planner(model, args, space) for _ in range(3)], splt.Planner(model, args, space)
+    pair = [envs.CarFollowing(), envs.CarFollowing()]
+    obs = [pair[0].reset(seed=1)[0], pair[1].reset(seed=2, options={"lead_stops": True})[0]]
+    for step in range(3):
+        got = batched(np.stack(obs))
+        assert got.shape == (2, 1)
+        for e in range(2):
+            expected = alone[e](obs[e])
+            np.testing.assert_allclose(got[e], expected, atol=1e-5)
+            torch.testing.assert_close(batched.last_scores[e], alone[e].last_scores[0], atol=1e-4, rtol=1e-5)
+            torch.testing.assert_close(batched.last_plan[1][e], alone[e].last_plan[1][0], atol=1e-4, rtol=1e-5)
+        obs = [env.step(got[e])[0] for e, env in enumerate(pair)]
+    assert not torch.allclose(batched.last_scores[0], batched.last_scores[1])  # the two episodes differ
+
+
+def test_evaluation_in_batches_returns_the_episodes_one_at_a_time():
+    # 3 protocol episodes in batches of 2 and 1, against one at a time: the same returns, crashes and env steps
+    model, _, args = _model()
+    space = envs.CarFollowing().action_space
+    one = splt.evaluate(splt.Planner(model, args, space), "CarFollowing-v0", episodes=3, batch=1)
+    two = splt.evaluate(splt.Planner(model, args, space), "CarFollowing-v0", episodes=3, batch=2)
+    np.testing.assert_allclose(two[0], one[0], atol=1e-3)
+    assert two[1:] == one[1:] and len(one[0]) == 3
 
 
 def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
@@ -255,12 +286,12 @@ def test_planning_horizon_stops_at_the_episode_end():
 
         def __call__(self, obs, steps_left=None):
             super().__call__(obs, steps_left)
-            return np.array([-1.0], np.float32)
+            return np.full((len(obs), 1), -1.0, np.float32)
 
     planner = Braking(model, args, envs.CarFollowing().action_space)
     splt.evaluate(planner, "CarFollowing-v0", episodes=1)
     assert planner.lengths == [3] * 38 + [2, 1]
-    assert planner.last_plan[0].shape[1] == 1  # the final plan has one step
+    assert planner.last_plan[0].shape[2] == 1  # the final plan has one step
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -272,7 +303,7 @@ def test_planner_scores_are_policy_major(monkeypatch):
     monkeypatch.setattr(splt, "plan_score", lambda rewards, gamma: torch.arange(len(rewards), dtype=torch.float32))
     planner = splt.Planner(model, args, envs.CarFollowing().action_space)
     planner(envs.CarFollowing().reset(seed=0)[0])
-    torch.testing.assert_close(planner.last_scores, torch.arange(32, dtype=torch.float32).view(8, 4))
+    torch.testing.assert_close(planner.last_scores[0], torch.arange(32, dtype=torch.float32).view(8, 4))
 
 
 def test_rollout_score_adds_the_discounted_final_return_to_go():
@@ -290,7 +321,7 @@ def test_rollout_score_adds_the_discounted_final_return_to_go():
     assert g == 0.99 and args.horizon == 3
     hand = 1 + g + g ** 2 + 10 * g ** 3
     assert hand == pytest.approx(12.67309, abs=1e-5)
-    torch.testing.assert_close(planner.last_scores, torch.full((8, 4), hand))
+    torch.testing.assert_close(planner.last_scores[0], torch.full((8, 4), hand))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -348,15 +379,18 @@ def test_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
 
 
 def test_a_long_evaluation_says_how_far_it_is(capsys):
-    # with the interval at 0 every episode but the last prints: episodes done, the running return and crash rate,
-    # the time left; the protocol's own returns are what the lines average
+    # with the interval at 0 every step but the last prints: episodes done, env steps, the time left; 3 episodes
+    # in batches of 2: the first line is the first step of episodes 0 and 1, and 2/3 are done while episode 2
+    # runs alone
     model, windows, args = _model()
-    returns, crashed, _ = splt.evaluate(splt.Planner(model, args, envs.CarFollowing().action_space),
-                                        "CarFollowing-v0", episodes=3, every=0.0)
+    _, _, steps = splt.evaluate(splt.Planner(model, args, envs.CarFollowing().action_space),
+                                "CarFollowing-v0", episodes=3, batch=2, every=0.0)
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluation:")]
-    assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
-    assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and f"crash rate {np.mean(crashed[:2]):.2f}" in lines[1]
-    assert all("min left" in line for line in lines)
+    assert lines[0].startswith("evaluation: 0/3 episodes done, 2 env steps | about ")
+    counted = [int(line.split(", ")[1].split()[0]) for line in lines]
+    assert counted == sorted(set(counted)) and counted[-1] == steps - 1  # the last step prints nothing
+    assert any(line.startswith("evaluation: 2/3 episodes done, ") for line in lines)
+    assert all(line.endswith("min left") for line in lines)
 
 
 def _pendulum_file(tmp_path, steps=300, drop=()):
@@ -428,3 +462,14 @@ def test_each_decoder_head_reads_the_token_before_what_it_predicts():
     assert all(same("action", t) for t in range(3)) and not same("action", 3)
     assert all(same(k, t) for k in ("diff", "reward", "value") for t in range(2))
     assert not same("diff", 2) and not same("reward", 2)
+
+
+def test_the_papers_and_the_pages_defaults_are_pinned():
+    # the authors' toy car setting: 2 world bits and 3 policy bits (32 candidates), beta 1e-3, windows of 10
+    # transitions, the action term weighted 5, gamma 0.99; planning over horizon 5 from the last 5 transitions with
+    # the robust min over world codes. The page's: 2 blocks of 64-d, batch 64, lr 3e-4 (the reference's 1e-4)
+    args = splt.Args()
+    assert (args.n_world, args.n_policy, args.beta, args.window, args.action_weight) == (2, 3, 1e-3, 10, 5.0)
+    assert (args.gamma, args.horizon, args.context, args.aggregate) == (0.99, 5, 5, "min")
+    assert (args.n_layer, args.n_embd, args.n_head, args.batch_size, args.lr) == (2, 64, 4, 64, 3e-4)
+    assert (args.weight_decay, args.dropout, args.train_steps) == (0.1, 0.1, 15_000)

@@ -100,9 +100,9 @@ def test_beam_search_finds_the_most_likely_sequence():
 
     first = torch.log(torch.tensor([[0.6, 0.4]]))
     seqs, logp = tt.beam_search(step, first, History(), 2, beam_width=2)
-    assert seqs[0].tolist() == [1, 0] and logp[0].item() == pytest.approx(math.log(0.38))
+    assert seqs.shape == (1, 2, 2) and seqs[0, 0].tolist() == [1, 0] and logp[0, 0].item() == pytest.approx(math.log(0.38))
     greedy, _ = tt.beam_search(step, first, History(), 2, beam_width=1)
-    assert greedy[0, 0].item() == 0  # a beam of one is greedy and misses it
+    assert greedy[0, 0, 0].item() == 0  # a beam of one is greedy and misses it
 
 
 def _model(D=5, n_bins=7, block=30, goal_dim=0):
@@ -131,8 +131,9 @@ def test_cached_decoding_equals_recomputation(goal_dim):
 class RecomputePlanner(tt.Planner):
     """The same searches with every token's logits recomputed from the row's whole history."""
 
-    def prefix(self, context, obs, goal=None):
-        bins = np.concatenate(list(context) + [self.disc.encode(obs, dims=range(self.obs_dim))])
+    def prefix(self, contexts, obs, goals=None):
+        (context,), (o,) = contexts, obs  # one episode
+        bins = np.concatenate(list(context) + [self.disc.encode(o, dims=range(self.obs_dim))])
         cache = History(bins)
         return self.step(None, cache), cache
 
@@ -165,13 +166,67 @@ def test_cached_plan_equals_recomputation():
     plans = []
     for planner in (cached, recompute):
         torch.manual_seed(1)
-        plans.append([planner.plan(context, obs).tolist() for _ in range(3)])
+        plans.append([planner.plan([context], obs[None]).tolist() for _ in range(3)])
     assert plans[0] == plans[1]
 
 
 def test_cached_trajectory_beam_equals_recomputation():
     (cached, recompute), context, obs = _planner_pair("imitation")
-    assert cached.imitate(context, obs).tolist() == recompute.imitate(context, obs).tolist()
+    assert cached.imitate([context], obs[None]).tolist() == recompute.imitate([context], obs[None]).tolist()
+
+
+@pytest.mark.parametrize("task", ["offline_rl", "imitation", "goal"])
+def test_a_batch_of_episodes_plans_each_as_if_alone(task, monkeypatch):
+    # three episodes with their own contexts, states (and goals) in one search: row k * E + e never mixes
+    # episodes, so each gets the action and the beams' scores (offline RL: the expected rewards of every
+    # candidate; beam search: the log-likelihoods) it gets alone. A 0.999 top-p cut keeps the likeliest bin
+    # only, so the sampled action tokens cannot differ.
+    (planner, _), _, _ = _planner_pair(task)
+    torch.manual_seed(1)  # a seed whose three episodes get different actions in each task
+    planner.model = tt.GPT(planner.D, 9, 6 * planner.D, goal_dim=2 if task == "goal" else 0, **TINY).eval()
+    for p in planner.model.parameters():  # weights whose plans differ between the episodes
+        torch.nn.init.normal_(p, std=1.0)
+    planner.args = dataclasses.replace(planner.args, cdf_act=0.999)
+    seen, score, search = [], tt.plan_score, tt.beam_search
+    monkeypatch.setattr(tt, "plan_score", lambda rewards, gamma: seen.append(rewards.clone()) or score(rewards, gamma))
+    monkeypatch.setattr(tt, "beam_search", lambda *a: seen.append(search(*a)) or seen[-1])
+    rng = np.random.default_rng(1)
+    contexts = [[planner.disc.encode(rng.normal(size=planner.D)) for _ in range(2)] for _ in range(3)]
+    obs, goals = rng.normal(size=(3, planner.obs_dim)), rng.normal(size=(3, 2))
+    if task == "offline_rl":
+        decode = lambda c, o, g: planner.plan(c, o)
+    else:
+        decode = lambda c, o, g: planner.imitate(c, o, None if task == "imitation" else g)
+    def last_scores(c, o, g):  # the action, and the last scores per episode (E, beams, ...)
+        seen.clear()
+        action = decode(c, o, g)
+        return action, seen[-1].unflatten(0, (-1, len(o))).transpose(0, 1) if task == "offline_rl" else seen[-1][1]
+
+    batched, rows = last_scores(contexts, obs, goals)
+    for e in range(3):
+        action, alone = last_scores(contexts[e:e + 1], obs[e:e + 1], goals[e:e + 1])
+        assert action.shape == (1, planner.act_dim) and action[0].tolist() == batched[e].tolist()
+        torch.testing.assert_close(rows[e], alone[0], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(rows[0], rows[1], atol=1e-3) and len({tuple(a) for a in batched}) > 1  # they differ
+
+
+def test_evaluation_in_batches_returns_the_episodes_one_at_a_time():
+    # 3 protocol episodes of a likelihood beam search in batches of 2 and 1, against one at a time: the same
+    # returns and env steps (episodes that end early leave the batch)
+    data = tt.envs.car_following_dataset(1000, seed=0)
+    episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
+    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    args = tt.Args(**{**TINY, "horizon": 2, "context": 2, "beam_width": 3, "n_bins": 16, "eval_episodes": 3,
+                      "task": "imitation"})
+    torch.manual_seed(0)
+    model = tt.GPT(7, 16, 5 * 7, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    planner = tt.Planner(model, disc, args, obs_dim=4, act_dim=1, device="cpu")
+    one = tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4, batch=1)
+    two = tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4, batch=2)
+    np.testing.assert_allclose(two[0], one[0], atol=1e-6)
+    assert two[2] == one[2] and len(one[0]) == 3 and len(set(np.round(one[0], 3))) > 1
 
 
 def test_trajectory_beam_search_beats_the_action_greedy_choice():
@@ -182,7 +237,7 @@ def test_trajectory_beam_search_beats_the_action_greedy_choice():
     log = torch.log
 
     class HandBuilt(tt.Planner):
-        def prefix(self, context, obs, goal=None):
+        def prefix(self, contexts, obs, goals=None):
             return log(torch.tensor([[0.6, 0.4, 1e-9, 1e-9]])), History()
 
         def step(self, tokens, cache):
@@ -199,7 +254,7 @@ def test_trajectory_beam_search_beats_the_action_greedy_choice():
     for width, horizon, first in ((2, 1, 1), (2, 2, 1), (1, 2, 0)):  # a beam of one is greedy
         args = tt.Args(**{**TINY, "beam_width": width, "horizon": horizon, "n_bins": 4, "task": "imitation"})
         planner = HandBuilt(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
-        assert planner.imitate([], np.zeros(1)).tolist() == [first]
+        assert planner.imitate([[]], np.zeros((1, 1))).tolist() == [[first]]
 
 
 def test_attention_is_causal_and_hides_value_tokens():
@@ -321,10 +376,10 @@ def test_planning_horizon_stops_at_the_episode_end():
     class Braking(tt.Planner):  # plans as usual, then brakes (action bin 0), so that no crash ends the episode
         horizons = []
 
-        def plan(self, context, obs, horizon=None):
+        def plan(self, contexts, obs, horizon=None):
             self.horizons.append(horizon)
-            super().plan(context, obs, horizon)
-            return np.array([0])
+            super().plan(contexts, obs, horizon)
+            return np.zeros((len(obs), 1), np.int64)
 
     planner = Braking(model, disc, args, obs_dim=4, act_dim=1, device="cpu")
     assert tt.episode_length(tt.envs.CarFollowing()) == 40
@@ -413,12 +468,12 @@ def test_plan_scores_expected_reward_plus_discounted_terminal_value(monkeypatch)
             pass
 
     planner = tt.Planner(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
-    planner.prefix = lambda context, obs, goal=None: (torch.zeros(1, 2), StubCache())
+    planner.prefix = lambda contexts, obs, goals=None: (torch.zeros(1, 2), StubCache())
     planner.step = lambda tokens, cache: next(following)
     seen = []
     score = tt.plan_score
     monkeypatch.setattr(tt, "plan_score", lambda rewards, gamma: seen.append(rewards.clone()) or score(rewards, gamma))
-    planner.plan([], np.zeros(1))
+    planner.plan([[]], np.zeros((1, 1)))
     torch.testing.assert_close(seen[-1], torch.tensor([[2.5, 4.0]]))
     assert score(seen[-1], 0.5).item() == pytest.approx(4.5)
 
@@ -483,7 +538,9 @@ def test_the_warm_up_is_linear_from_the_first_update_then_cosine_to_a_tenth():
 
 
 def test_a_long_evaluation_says_how_far_it_is(capsys):
-    # with the interval at 0 every episode but the last prints: episodes done, the running return, the time left
+    # with the interval at 0 every step but the last prints: episodes done, env steps, the time left; 3 episodes
+    # in batches of 2: the first line is the first step of episodes 0 and 1, and 2/3 are done while episode 2
+    # runs alone
     data = tt.envs.car_following_dataset(1000, seed=0)
     episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
     disc = tt.Discretizer(np.concatenate(episodes), 16)
@@ -491,11 +548,14 @@ def test_a_long_evaluation_says_how_far_it_is(capsys):
                       "eval_episodes": 3})
     torch.manual_seed(0)
     model = tt.GPT(7, 16, 5 * 7, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
-    returns, _, _ = tt.evaluate(tt.Planner(model, disc, args, obs_dim=4, act_dim=1, device="cpu"), "CarFollowing-v0",
-                                args, obs_dim=4, every=0.0)
+    _, _, steps = tt.evaluate(tt.Planner(model, disc, args, obs_dim=4, act_dim=1, device="cpu"),
+                              "CarFollowing-v0", args, obs_dim=4, batch=2, every=0.0)
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluation:")]
-    assert [line.split(" | ")[0] for line in lines] == ["evaluation: 1/3 episodes", "evaluation: 2/3 episodes"]
-    assert f"return {np.mean(returns[:2]):.2f}" in lines[1] and all("min left" in line for line in lines)
+    assert lines[0].startswith("evaluation: 0/3 episodes done, 2 env steps | about ")
+    counted = [int(line.split(", ")[1].split()[0]) for line in lines]
+    assert counted == sorted(set(counted)) and counted[-1] == steps - 1  # the last step prints nothing
+    assert any(line.startswith("evaluation: 2/3 episodes done, ") for line in lines)
+    assert all(line.endswith("min left") for line in lines)
 
 
 def _pendulum_file(tmp_path, steps=300, drop=()):
@@ -603,3 +663,15 @@ def test_settings_the_data_rules_out_are_refused_in_one_line(argv, says, fits, c
         tt.parse_args(argv)
     assert says in capsys.readouterr().err.strip().splitlines()[-1]
     tt.parse_args(argv[:-1] + [fits])
+
+
+def test_the_papers_and_the_pages_defaults_are_pinned():
+    # the paper and jannerm's code: 100 quantile bins, gamma 0.99, action tokens weighted 5, AdamW lr 6e-4 with
+    # weight decay 0.1, dropout 0.1, 4 heads, a 512-token context cap; beam_plan's beam 128, expansion 2 and a 0.6
+    # top-p cut over the last 5 real transitions. The page's (SPLT's setting): horizon 5, 2 blocks of 64-d, batch 64
+    args = tt.Args()
+    assert (args.n_bins, args.strategy, args.gamma, args.action_weight) == (100, "quantile", 0.99, 5.0)
+    assert (args.lr, args.weight_decay, args.dropout, args.n_head, args.max_tokens) == (6e-4, 0.1, 0.1, 4, 512)
+    assert (args.beam_width, args.n_expand, args.cdf_act, args.context) == (128, 2, 0.6, 5)
+    assert (args.horizon, args.n_layer, args.n_embd, args.batch_size, args.train_steps) == (5, 2, 64, 64, 15_000)
+    assert (args.task, args.dataset, args.termination_penalty) == ("offline_rl", "car_following", 0.0)
