@@ -675,3 +675,36 @@ def test_the_papers_and_the_pages_defaults_are_pinned():
     assert (args.beam_width, args.n_expand, args.cdf_act, args.context) == (128, 2, 0.6, 5)
     assert (args.horizon, args.n_layer, args.n_embd, args.batch_size, args.train_steps) == (5, 2, 64, 64, 15_000)
     assert (args.task, args.dataset, args.termination_penalty) == ("offline_rl", "car_following", 0.0)
+
+
+def test_each_episode_of_a_batch_executes_its_own_best_beam(monkeypatch):
+    # two episodes, two beams each (horizon 1, no expansion); a stubbed sampler gives row k * E + e action k; the
+    # reward's bins (centres 1 and 3) score episode 0's actions 0 / 1 at E[r] 1.2 / 2.8 and episode 1's at 1.4 /
+    # 2.6 (the value adds the same to all), so both episodes execute action 1 (a best beam read across episodes
+    # would give episode 1 action 0)
+    disc = tt.Discretizer.from_state_dict({"edges": torch.tensor(
+        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]], dtype=torch.float64)})
+    args = tt.Args(**{**TINY, "horizon": 1, "beam_width": 2, "n_expand": 1, "n_bins": 2, "gamma": 0.5})
+
+    class StubCache:
+        def push(self, *a):
+            pass
+
+        def keep(self, *a):
+            pass
+
+    p1 = {(0, 0): 0.1, (0, 1): 0.9, (1, 0): 0.2, (1, 1): 0.8}  # (episode, action) -> p(reward bin 1)
+    fed = []
+
+    def step(tokens, cache):
+        fed.append(tokens.tolist())
+        if len(fed) == 1:  # after the action token: the reward's logits for row k * E + e
+            return torch.log(torch.tensor([[1 - p1[i % 2, a], p1[i % 2, a]] for i, a in enumerate(tokens.tolist())]))
+        return torch.zeros(len(tokens), 2)
+
+    planner = tt.Planner(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
+    planner.prefix = lambda contexts, obs, goals=None: (torch.zeros(len(obs), 2), StubCache())
+    planner.step = step
+    monkeypatch.setattr(torch, "multinomial", lambda probs, n: (torch.arange(len(probs)) // 2)[:, None])
+    assert planner.plan([[], []], np.zeros((2, 1))).tolist() == [[1], [1]]
+    assert fed[0] == [0, 0, 1, 1]  # rows 0, 1: beam 0 of episodes 0, 1; rows 2, 3: beam 1
