@@ -561,39 +561,6 @@ def evaluate(agent, eval_envs, episodes, device, seed):
         return float(np.mean(returns)), float(np.mean(successes))
 
 
-@torch.no_grad()
-def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """One evaluation episode (mode actions, or `plan`): filter the first `context` frames, then
-    predict the rest open loop (prior only, the real actions). Returns real and predicted frames."""
-    obs = as_obs(env.reset(seed=seed)[0])
-    frames, actions, state = [obs], [], agent.initial_state(device)
-    for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
-        if plan is None:
-            action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        else:  # the env actions of `plan`: two models can be shown the same episode
-            action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
-        obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
-        obs = as_obs(obs)
-        frames.append(obs)
-        actions.append(action)
-        if terminated or truncated:
-            break
-    wm, real = agent.wm, np.stack(frames)
-    h, z, prev = agent.initial_state(device)
-    preds = []
-    for t in range(len(real)):
-        if t < context:  # observed: posterior
-            h, z, _, _ = wm.rssm.obs_step(h, z, prev, wm.encoder(torch.as_tensor(real[t:t + 1], device=device)))
-        else:  # imagined: prior with the real action
-            h, z, _ = wm.rssm.img_step(h, z, prev, sample=False)
-        preds.append(wm.decoder(torch.cat([h, z], -1))[0].cpu().numpy())
-        prev = actions[t] if t < len(actions) else prev
-    pred = np.stack(preds)
-    if real.dtype == np.uint8:
-        pred = np.clip(pred * 255, 0, 255).astype(np.uint8)
-    return real, pred
-
-
 # ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
               "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",

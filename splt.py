@@ -722,8 +722,10 @@ def validate(args):
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    require(args.dataset == "car_following" or from_file,
+    require(args.dataset == "car_following" or from_file or args.eval_only,  # --eval-only reads no dataset
             f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")
+    require(not args.eval_only or args.dataset == "car_following" or args.env_id,
+            f"--eval-only: --env-id names the env to evaluate {args.resume} in")
     if args.env_id:  # found now, not after training
         require(":" in args.env_id or args.env_id in gym.registry,
                 f"--env-id: unknown environment id {args.env_id!r}")
@@ -756,10 +758,8 @@ def check_fit(data, env_id):
         values = set(actions[:, 0].tolist())
         ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
     else:  # floats inside the bounds, give or take a tenth of the range (the data's noise)
-        slack = 0.1 * (act.high - act.low) if isinstance(act, gym.spaces.Box) else 0
-        ok = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and \
-            actions.dtype.kind == "f" and bool(np.all((actions >= act.low - slack) &
-                                                      (actions <= act.high + slack)))
+        box = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and actions.dtype.kind == "f"
+        ok = box and bool(np.all(np.abs(actions - (act.high + act.low) / 2) <= 0.6 * (act.high - act.low)))
     require(ok, f"--dataset: actions of shape {actions.shape[1:]} ({actions.dtype}, "
             f"{actions.min():.3g} to {actions.max():.3g}) do not fit {name}'s action space {act}")
 

@@ -1,4 +1,4 @@
-"""Trajectory Transformer: offline RL, imitation and goal reaching as modelling of discretized tokens.
+"""Trajectory Transformer: offline RL, imitation and goal reaching as modelling discretized tokens.
 
 Paper: "Offline Reinforcement Learning as One Big Sequence Modeling Problem", Michael Janner, Qiyang
 Li, Sergey Levine, 2021, arXiv:2106.02039. Reference code: jannerm/trajectory-transformer
@@ -7,7 +7,7 @@ Li, Sergey Levine, 2021, arXiv:2106.02039. Reference code: jannerm/trajectory-tr
 docs/trajectory_transformer.md.
 
 Implementation details:
- 1. A transition is [s, a, r, V], one token per scalar; V_t = sum_{k>t} gamma^(k-t-1) r_k, gamma 0.99.
+ 1. A transition is [s, a, r, V], a token per scalar; V_t = sum_{k>t} gamma^(k-t-1) r_k, gamma 0.99.
  2. Discretizer: quantile or uniform bins per dimension, bin midpoints; token = bin + d * n_bins.
  3. Episode ends: windows never cross an episode's end; padding past it is masked out of the loss.
  4. GPT (nanoGPT): pre-LN blocks, learned positions, causal attention that hides every value token.
@@ -20,19 +20,18 @@ Implementation details:
 Deviations from the paper and the reference code (one line each; the reasons on the docs page):
  - Defaults: 2 blocks of 64-d, batch 64, 15,000 updates (paper: 4 blocks of 128-d, batch 256).
  - A loss mask on padding instead of a stop token kept in the loss.
- - Windows of context + horizon transitions instead of cropping the input while planning.
  - A key-value cache during decoding (reference: the whole prefix recomputed for every token).
  - The context's value tokens hold the bin of 0 (no query attends to a value token).
- - --termination-penalty is added to a terminal's last reward, default 0 (reference: -100, replaced).
+ - --termination-penalty is added to a terminal's reward, default 0 (reference: -100, replaced).
  - Quantile bins put the car data's crash reward (-99) in the slowest driving's bin (decoded -49.6).
  - Imitation's likelihood counts the reward tokens, skips the value tokens (paper: s and a only).
  - Plans stop at the episode's end (jannerm always plans `horizon` steps; the SPLT authors stop).
- - The model's input is not cropped while planning (reference: 79 tokens on Hopper at H = 15).
+ - Windows of context + horizon transitions, the input uncropped while planning (reference: crops).
  - In imitation the value placeholder (bin 0) predicts the next state's first token (plan: argmax).
  - Goal tokens have learned positions and attend to each other.
  - No residual dropout after attention; heads from N(0, 0.02) (reference: kaiming-uniform).
  - The learning rate decays with updates, stays at 10% (reference: by tokens, climbs back).
- - No `k_act` top-k for action tokens (the cdf cut only); np.quantile edges (reference: a strided sort).
+ - No `k_act` top-k for actions (the cdf cut only); np.quantile edges (reference: a strided sort).
 """
 
 import argparse
@@ -292,9 +291,6 @@ class Discretizer:
         dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
         return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
 
-    def state_dict(self):
-        return {"edges": torch.from_numpy(self.edges)}
-
     @classmethod
     def from_state_dict(cls, state):
         self = cls.__new__(cls)
@@ -499,7 +495,7 @@ class Planner:
             for d in range(2):  # reward, value: expectations over the bins; feed the likeliest bin
                 probs = logits.softmax(-1)
                 expected.append(probs @ centers[d])
-                if d == 0 or t < H - 1:  # the last value's output (the next state's first token) is never used
+                if d == 0 or t < H - 1:  # the last V's output (s_{t+1}'s first token) is never used
                     logits = self.step(probs.argmax(-1), cache)
             rewards[:, t], rewards[:, t + 1] = expected
             scores = plan_score(rewards, args.gamma).view(-1, E)  # (candidates, E)
@@ -514,6 +510,10 @@ class Planner:
 
 
 # ------------------------------------------------- data, training, evaluation ---------------------
+BUILT_IN = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
+            "four_rooms": "FourRooms-v0"}  # the built-in datasets and their envs
+
+
 def load_data(args):
     """The D4RL dictionary for --dataset, and the env id to evaluate in."""
     if args.dataset == "car_following":
@@ -526,6 +526,14 @@ def load_data(args):
     if args.dataset.startswith("minari:"):
         return envs.load_minari(args.dataset[len("minari:"):]), args.env_id
     return envs.load_dataset(args.dataset), args.env_id
+
+
+def env_dims(env_id, goal_dims=None):
+    """The sizes of s (less the goal dims) and a in env `env_id`'s transitions (a Discrete action: 1)."""
+    env = envs.make_env(env_id)
+    act = env.action_space
+    obs_dim = env.observation_space.shape[0] - (len(goal_dims) if goal_dims else 0)
+    return obs_dim, 1 if isinstance(act, gym.spaces.Discrete) else int(np.prod(act.shape))
 
 
 def make_optimizer(model, args):
@@ -608,8 +616,8 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.
 def save_checkpoint(path, model, opt, disc, step, args, rng):
     rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
             "python": random.getstate()}
-    state = {"model": model.state_dict(), "opt": opt.state_dict(), "disc": disc.state_dict(),
-             "step": step, "args": dataclasses.asdict(args), "rng": rngs}
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "args": dataclasses.asdict(args),
+             "disc": {"edges": torch.from_numpy(disc.edges)}, "rng": rngs}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic
 
@@ -623,20 +631,24 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    data, env_id = load_data(args)
-    if not env_id:  # said now, not after training
-        print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
-              "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID", flush=True)
-    goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None  # --task goal is FourRooms-only
-    episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
-    obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
-    act_dim = episodes[0].shape[1] - obs_dim - 2
-    D, length = episodes[0].shape[1], args.context + args.horizon
-    integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
-    goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
-    disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
+    goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None  # FourRooms only
     state = torch.load(args.resume, map_location=device, weights_only=True) if args.resume else None
-    trained = state["args"]["context"] + state["args"]["horizon"] if args.eval_only else length
+    if args.eval_only:  # the model alone: the checkpoint's bins, the env's sizes; no dataset
+        env_id = BUILT_IN.get(args.dataset, args.env_id)
+        (obs_dim, act_dim), saved = env_dims(env_id, goal_dims), state["args"]
+        trained = saved["context"] + saved["horizon"]
+    else:  # the dataset's episodes of [s, a, r, V] and their bins
+        data, env_id = load_data(args)
+        if not env_id:  # said now, not after training
+            print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
+                  "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID", flush=True)
+        episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
+        obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
+        act_dim, trained = episodes[0].shape[1] - obs_dim - 2, args.context + args.horizon
+        integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
+        goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
+        disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
+    D, length = obs_dim + act_dim + 2, args.context + args.horizon
     model = GPT(D, args.n_bins, trained * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
                 goal_dim=len(goal_dims) if goal_dims else 0).to(device)
     opt = make_optimizer(model, args)
@@ -650,7 +662,6 @@ def main(args):
             rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
             random.setstate(state["rng"]["python"])
-    windows = Windows(episodes, disc, length, goals)  # after --resume: the checkpoint's bins
 
     name = args.dataset.replace("/", "_")
     run_dir = args.run_dir or f"runs/trajectory_transformer__{name}__{args.seed}__{time.time():.0f}"
@@ -667,8 +678,10 @@ def main(args):
     log = csv.DictWriter(csv_file, ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"])
     if csv_file.tell() == 0:
         log.writeheader()
-    print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
-          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
+    if not args.eval_only:
+        windows = Windows(episodes, disc, length, goals)  # after --resume: the checkpoint's bins
+        print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
+              f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
 
     model.train()
     start, step0, losses = time.time(), step, []
@@ -694,8 +707,7 @@ def main(args):
                   flush=True)
             losses = []
         if step % args.checkpoint_every == 0 or step == args.train_steps:
-            path = os.path.join(run_dir, "checkpoint.pt")
-            save_checkpoint(path, model, opt, disc, step, args, rng)
+            save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, disc, step, args, rng)
 
     last_loss = float(np.mean(losses)) if losses else row["loss"] if step > step0 else float("nan")
     result = {"run_dir": run_dir, "step": max(step, step0), "loss": last_loss}
@@ -754,18 +766,24 @@ def validate(args):
             f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
-    own = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowing-v0",
-           "four_rooms": "FourRooms-v0"}  # the built-in datasets and their envs
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    require(args.dataset in own or from_file, f"--dataset must be one of {', '.join(own)}, minari:ID or an "
-            f"existing .npz file, got {args.dataset!r}")
+    require(args.dataset in BUILT_IN or from_file or args.eval_only, f"--dataset must be one of "  # eval: unread
+            f"{', '.join(BUILT_IN)}, minari:ID or an existing .npz file, got {args.dataset!r}")
     require(not args.env_id or ":" in args.env_id or args.env_id in gym.registry,  # now, not later
             f"--env-id: unknown environment id {args.env_id!r}")
-    require(args.dataset not in own or args.env_id in ("", own.get(args.dataset)),
+    require(args.dataset not in BUILT_IN or args.env_id in ("", BUILT_IN.get(args.dataset)),
             f"--env-id: the built-in dataset {args.dataset} is evaluated in its own env, "
-            f"{own.get(args.dataset)}; --env-id is for PATH.npz or minari:ID")
+            f"{BUILT_IN.get(args.dataset)}; --env-id is for PATH.npz or minari:ID")
     require(args.task != "goal" or args.dataset == "four_rooms",
             "--task goal needs --dataset four_rooms (goals are FourRooms cells)")
+    goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None  # they leave the state
+    if args.eval_only:  # the model and its env alone: their transitions must have the same tokens
+        env_id = BUILT_IN.get(args.dataset, args.env_id)
+        require(env_id, f"--eval-only: --env-id names the env to evaluate {args.resume} in")
+        D = torch.load(args.resume, map_location="cpu", weights_only=True)["disc"]["edges"].shape[0]
+        require(sum(env_dims(env_id, goal_dims)) + 2 == D, f"--env-id {env_id}: its transitions are not the {D} "
+                f"tokens of {args.resume}'s model")
+        return
     if from_file:
         try:  # the file's own problems, named by envs, then its fit to the env
             data = load_data(args)[0]
@@ -778,9 +796,8 @@ def validate(args):
             check_fit(data, args.env_id)
     require(args.dataset != "four_rooms" or args.n_bins >= 4, "--n-bins must be at least 4 for "
             "four_rooms' 4 actions (integer actions get a bin each)")
-    shapes = data if from_file else load_data(dataclasses.replace(args, dataset_steps=1))[0]  # one row
-    goal = len(envs.FourRooms.goal_dims) if args.task == "goal" else 0  # goal dims leave the state
-    D = shapes["observations"].shape[1] - goal + shapes["actions"][:1].size + 2  # s, a, r, V tokens
+    D = 2 + (data["observations"].shape[1] + data["actions"][:1].size if from_file else  # s a r V
+             sum(env_dims(BUILT_IN[args.dataset], goal_dims)))
     require((args.context + args.horizon) * D <= args.max_tokens, f"--context + --horizon = "
             f"{args.context + args.horizon} transitions of {D} tokens exceed --max-tokens {args.max_tokens}")
 
@@ -797,10 +814,8 @@ def check_fit(data, env_id):
         values = set(actions[:, 0].tolist())
         ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
     else:  # floats inside the bounds, give or take a tenth of the range (the data's noise)
-        slack = 0.1 * (act.high - act.low) if isinstance(act, gym.spaces.Box) else 0
-        ok = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and \
-            actions.dtype.kind == "f" and bool(np.all((actions >= act.low - slack) &
-                                                      (actions <= act.high + slack)))
+        box = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and actions.dtype.kind == "f"
+        ok = box and bool(np.all(np.abs(actions - (act.high + act.low) / 2) <= 0.6 * (act.high - act.low)))
     require(ok, f"--dataset: actions of shape {actions.shape[1:]} ({actions.dtype}, "
             f"{actions.min():.3g} to {actions.max():.3g}) do not fit {name}'s action space {act}")
 

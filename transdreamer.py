@@ -667,40 +667,6 @@ def evaluate(agent, eval_envs, episodes, device, seed):
         return float(np.mean(returns)), float(np.mean(successes))
 
 
-@torch.no_grad()
-def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
-    """One evaluation episode (mode actions, or `plan`): encode the first `context` frames, then
-    predict the rest open loop (prior modes fed back, the real actions). Returns real and predicted frames."""
-    obs = as_obs(env.reset(seed=seed)[0])
-    frames, actions, state = [obs], [], agent.initial_state(device)
-    for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
-        if plan is None:
-            action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
-        else:  # the env actions of `plan`: two models can be shown the same episode
-            action = torch.as_tensor(from_env_action(plan[t], env.action_space), device=device)[None]
-        obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
-        obs = as_obs(obs)
-        frames.append(obs)
-        actions.append(action)
-        if terminated or truncated:
-            break
-    wm, real = agent.wm, np.stack(frames)
-    history, preds = agent.initial_state(device)[0], []
-    for t in range(len(real)):
-        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])[0]
-        if t < context:  # observed: the myopic posterior
-            z = wm.tssm.sample(wm.tssm.post_net(wm.encoder(torch.as_tensor(real[t:t + 1], device=device))), True)
-        else:  # imagined: the prior's mode
-            z = wm.tssm.sample(wm.tssm.prior_net(h), mode=True)
-        preds.append(wm.decoder(torch.cat([h, z], -1))[0].cpu().numpy())
-        if t < len(actions):
-            history = torch.cat([history, torch.cat([z, actions[t]], -1)[:, None]], 1)
-    pred = np.stack(preds)
-    if real.dtype == np.uint8:
-        pred = np.clip(pred * 255, 0, 255).astype(np.uint8)
-    return real, pred
-
-
 # ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
               "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",

@@ -104,6 +104,67 @@ def load_agent(algo, path):
     return module, agent.eval(), env, state
 
 
+def open_loop_prediction(agent, env, device, seed, context=5, steps=30, plan=None):
+    """One evaluation episode (mode actions, or the env actions of `plan`, so that two models can be shown the same
+    episode): the model observes the first `context` frames (posterior), then predicts the rest open loop from the
+    real actions (Dreamer: the prior's GRU steps with its mean; TransDreamer: the prior's mode fed back as tokens).
+    Returns the real and predicted frames (T, ...)."""
+    import numpy as np
+    import torch
+
+    module = sys.modules[type(agent).__module__]  # dreamer or transdreamer: the env helpers of the agent's script
+    space = env.action_space
+    with torch.no_grad():
+        obs = module.as_obs(env.reset(seed=seed)[0])
+        frames, actions, state = [obs], [], agent.initial_state(device)
+        for t in range(steps - 1 if plan is None else min(steps - 1, len(plan))):
+            if plan is None:
+                action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=False)
+            else:
+                action = torch.as_tensor(module.from_env_action(plan[t], space), device=device)[None]
+            obs, _, terminated, truncated, _ = env.step(module.to_env_action(action, space))
+            obs = module.as_obs(obs)
+            frames.append(obs)
+            actions += [action]
+            if terminated or truncated:
+                break
+        real = np.stack(frames)
+        observed = [agent.wm.encoder(torch.as_tensor(frame[None], device=device)) for frame in real[:context]]
+        decode = lambda h, z: agent.wm.decoder(torch.cat([h, z], -1))[0].cpu().numpy()  # noqa: E731
+        predict = _rssm_open_loop if hasattr(agent.wm, "rssm") else _tssm_open_loop
+        pred = np.stack(predict(agent, observed, actions, len(real), decode, device))
+    return real, np.clip(pred * 255, 0, 255).astype(np.uint8) if real.dtype == np.uint8 else pred
+
+
+def _rssm_open_loop(agent, observed, actions, n, decode, device):
+    """Dreamer's frames decode(h_t, z_t), t < n: posterior steps on the `observed` embeddings, then prior steps (the
+    mean, no sample), each fed the real previous action."""
+    rssm, (h, z, prev), frames = agent.wm.rssm, agent.initial_state(device), []
+    for t in range(n):
+        if t < len(observed):
+            h, z, _, _ = rssm.obs_step(h, z, prev, observed[t])
+        else:
+            h, z, _ = rssm.img_step(h, z, prev, sample=False)
+        frames.append(decode(h, z))
+        prev = actions[t] if t < len(actions) else prev
+    return frames
+
+
+def _tssm_open_loop(agent, observed, actions, n, decode, device):
+    """TransDreamer's frames decode(h_t, z_t), t < n: h_t from the last T - 1 tokens [z_s, a_s], z_t the myopic
+    posterior's mode on the `observed` embeddings, then the prior's mode; each [z_t, a_t] becomes a token."""
+    import torch
+
+    tssm, history, frames = agent.wm.tssm, agent.initial_state(device)[0], []
+    for t in range(n):
+        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])[0]
+        z = tssm.sample(tssm.post_net(observed[t]) if t < len(observed) else tssm.prior_net(h), mode=True)
+        frames.append(decode(h, z))
+        if t < len(actions):
+            history = torch.cat([history, torch.cat([z, actions[t]], -1)[:, None]], 1)
+    return frames
+
+
 def open_loop_figure(algo, checkpoint, path, context=5, seed=20_000):
     """Real frames over the model's open-loop prediction of one mode-action episode: `context` frames observed
     (posterior), the rest imagined from the real actions (prior only)."""
@@ -113,7 +174,7 @@ def open_loop_figure(algo, checkpoint, path, context=5, seed=20_000):
     import matplotlib.pyplot as plt
 
     module, agent, env, _ = load_agent(algo, checkpoint)
-    real, pred = module.open_loop_prediction(agent, env, "cpu", seed, context=context)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed, context=context)
     if real.ndim == 4:  # images: a row of real frames over a row of model frames
         n = min(len(real), 15)
         fig, axes = plt.subplots(2, n, figsize=(1.1 * n, 2.6), squeeze=False)
@@ -340,7 +401,7 @@ def frames(task, seed=0, files=None):
         if task is None:  # from the checkpoints
             task, seed = f"balls{agent.args.num_balls}", agent.args.seed
         plan = plan or scripted_plan(env, episode_seed)
-        real, pred = module.open_loop_prediction(agent, env, "cpu", episode_seed, steps=len(plan) + 1, plan=plan)
+        real, pred = open_loop_prediction(agent, env, "cpu", episode_seed, steps=len(plan) + 1, plan=plan)
         rows = rows or [("real", real)]
         rows.append((name, pred))
     import matplotlib

@@ -87,7 +87,8 @@ def test_no_line_of_the_answer_survives_anywhere_in_the_student_copy(tmp_path, n
     answers = ma.answer_lines(open(os.path.join(ROOT, script)).read(), functions)
     assert len(answers) >= 10  # the bodies are real code, not a line or two
     report = ma.make_assignment(str(tmp_path), script, functions)
-    assert "tools/mutants.py" in report["left out"] and os.path.isfile(tmp_path / test_file)
+    assert report["left out"] == ["tools/mutants.py"] and os.path.isfile(tmp_path / test_file)
+    assert os.path.isfile(tmp_path / "docs" / "assignments.md")  # the handout itself
     for folder, _, names in os.walk(tmp_path):
         for file_name in names:
             try:

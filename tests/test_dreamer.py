@@ -12,6 +12,7 @@ import torch
 
 import dreamer
 import envs
+from benchmarks.transdreamer_vs_dreamer import open_loop_prediction
 
 TINY = dict(deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, batch_size=4, seq_len=8, horizon=5)
 
@@ -336,10 +337,10 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
 def test_open_loop_prediction_shapes():
     agent, _ = _agent_and_batch()
     env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(agent.args))  # the default egocentric view
-    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=0, context=3, steps=10)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed=0, context=3, steps=10)
     assert real.shape == pred.shape == (10, 3, 14, 14) and pred.dtype == np.uint8  # 7 x 7 cells of 2 x 2 pixels
     plan = [1, 1, 2, 0, 3, 3]  # given env actions: the real frames are the env's own under that plan
-    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
     obs, _ = env.reset(seed=4)
     expected = [obs] + [env.step(a)[0] for a in plan]
     assert real.shape == pred.shape == (len(plan) + 1, 3, 14, 14) and np.array_equal(real, np.stack(expected))
@@ -551,7 +552,7 @@ def test_open_loop_prediction_equals_a_manual_rollout():
     env = envs.make_env("HiddenOrderBalls-v0", **dreamer.env_kwargs(agent.args))
     plan = [0, 0, 2, 3, 3, 1, 0, 2, 2]
     torch.manual_seed(3)
-    real, pred = dreamer.open_loop_prediction(agent, env, "cpu", seed=5, context=4, steps=10, plan=plan)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed=5, context=4, steps=10, plan=plan)
     rssm, wm = agent.wm.rssm, agent.wm
     torch.manual_seed(3)
     with torch.no_grad():

@@ -83,6 +83,27 @@ def test_loss_equals_the_sum_of_hand_computed_terms():
     assert total.item() == pytest.approx(5 * 0.25 + 5 + 4 + 1 + 0.1 * math.log(2), rel=1e-6)
 
 
+def test_batch_loss_hands_the_loss_targets_z_scored_with_their_own_statistics(monkeypatch):
+    model, _, args = _model()
+    stats = {"obs": (1.0, 2.0), "act": (-1.0, 4.0), "diff": (0.5, 0.25), "reward": (3.0, 10.0), "value": (-2.0, 5.0)}
+    for k, (mean, std) in stats.items():  # the buffers the data's statistics live in
+        getattr(model, k + "_mean").fill_(mean)
+        getattr(model, k + "_std").fill_(std)
+    batch = {"obs": torch.full((1, 2, 4), 3.0), "act": torch.full((1, 2, 1), 7.0), "diff": torch.full((1, 2, 4), 1.0),
+             "reward": torch.full((1, 2), 13.0), "value": torch.full((1, 2), 8.0)}
+    valid, seen = torch.tensor([[True, False]]), {}
+    monkeypatch.setattr(model, "forward", lambda obs_n, act_n, valid: seen.update(obs=obs_n, act=act_n) or {})
+    monkeypatch.setattr(splt, "splt_loss", lambda out, targets, valid, weight, beta: seen.update(
+        targets=targets, valid=valid, weight=weight, beta=beta) or (torch.zeros(()), {}))
+    splt.batch_loss(model, batch, valid, args)
+    # the model sees (3 - 1) / 2 = 1 and (7 + 1) / 4 = 2; the targets: a (7 + 1) / 4 = 2, ds (1 - 0.5) / 0.25 = 2,
+    # r (13 - 3) / 10 = 1, V (8 + 2) / 5 = 2, each in the units of its own statistics
+    assert bool((seen["obs"] == 1).all()) and bool((seen["act"] == 2).all())
+    assert {k: sorted(set(v.flatten().tolist())) for k, v in seen["targets"].items()} == \
+        {"action": [2.0], "diff": [2.0], "reward": [1.0], "value": [2.0]}
+    assert seen["valid"] is valid and (seen["weight"], seen["beta"]) == (args.action_weight, args.beta)
+
+
 def test_windows_targets_by_hand():
     data = {"observations": np.array([[0.0, 1, 2, 3], [1, 1, 2, 3], [2, 1, 2, 3]], np.float32),
             "actions": np.array([[0.1], [0.2], [0.3]], np.float32), "rewards": np.array([1.0, 2.0, 3.0], np.float32),
@@ -190,7 +211,7 @@ def test_a_batch_of_episodes_plans_each_as_if_alone():
     alone, batched = [splt.Planner(model, args, space) for _ in range(3)], splt.Planner(model, args, space)
     pair = [envs.CarFollowing(), envs.CarFollowing()]
     obs = [pair[0].reset(seed=1)[0], pair[1].reset(seed=2, options={"lead_stops": True})[0]]
-    for step in range(3):
+    for _ in range(3):
         got = batched(np.stack(obs))
         assert got.shape == (2, 1)
         for e in range(2):
@@ -228,11 +249,19 @@ def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
     assert resumed["step"] == 30
 
 
-def test_main_reads_a_d4rl_file(tmp_path):
+def test_main_reads_a_d4rl_file_and_evaluates_without_it(tmp_path, capsys, monkeypatch):
     path = str(tmp_path / "cars.npz")
     envs.save_dataset(path, envs.car_following_dataset(500, seed=1))
-    out = splt.main(_tiny_args(tmp_path, dataset=path, env_id="CarFollowing-v0", eval_episodes=1))
-    assert np.isfinite(out["eval_return"])
+    out = splt.main(_tiny_args(tmp_path, dataset=path, eval_episodes=1))  # no env: trained and saved
+    assert "eval_return" not in out
+    os.remove(path)  # evaluation needs the model and the env, not the data
+    monkeypatch.setattr(splt, "load_data", lambda args: pytest.fail("--eval-only built the training dataset"))
+    argv = ["--resume", os.path.join(out["run_dir"], "checkpoint.pt"), "--eval-only", "--eval-episodes", "1"]
+    with pytest.raises(SystemExit):
+        splt.parse_args(argv)
+    assert "--eval-only: --env-id names the env to evaluate" in capsys.readouterr().err
+    args = splt.parse_args(argv + ["--env-id", "CarFollowing-v0", "--run-dir", str(tmp_path / "ev")])
+    assert args.dataset == path and np.isfinite(splt.main(args)["eval_return"])
 
 
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),

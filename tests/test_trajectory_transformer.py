@@ -275,6 +275,18 @@ def test_attention_is_causal_and_hides_value_tokens():
     torch.testing.assert_close(hidden[:, mask], base[:, mask])
 
 
+def test_each_position_reads_the_head_of_the_next_tokens_dimension():
+    # the output at trajectory position p predicts token p + 1, whose dimension is (p + 1) % D: head[(p + 1) % D]
+    model, seen = _model(), {}
+    torch.nn.init.normal_(model.head, std=1.0)  # heads that differ
+    model.ln_f.register_forward_hook(lambda module, inputs, out: seen.update(h=out))
+    with torch.no_grad():
+        for start, L in ((0, 12), (7, 6)):  # from the first position, and from one inside a transition
+            logits = model(torch.randint(0, 7, (2, L)), start)
+            for i in range(L):
+                torch.testing.assert_close(logits[:, i], seen["h"][:, i] @ model.head[(start + i + 1) % 5])
+
+
 def _tiny_args(tmp_path, **kw):
     values = dict(TINY, dataset_steps=1500, batch_size=16, train_steps=40, warmup=5, log_every=20,
                   checkpoint_every=20, eval_episodes=1, beam_width=4, horizon=2, context=2, n_bins=16,
@@ -491,9 +503,14 @@ def test_main_smoke_run_executes_only_valid_actions(tmp_path, monkeypatch):
     assert executed and all(executed)
 
 
-def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, capsys):
+def _no_dataset(args):
+    raise AssertionError("--eval-only built the training dataset")
+
+
+def test_eval_only_plans_with_other_flags_within_the_trained_length(tmp_path, capsys, monkeypatch):
     out = tt.main(_tiny_args(tmp_path / "train", task="offline_rl"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    monkeypatch.setattr(tt, "load_data", _no_dataset)  # the model alone: no dataset is built to evaluate it
     first = tt.main(_tiny_args(tmp_path / "a", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1,
                                train_steps=60))  # more than the checkpoint's 40: eval-only must still train none
     again = tt.main(_tiny_args(tmp_path / "b", resume=ckpt, eval_only=True, beam_width=2, n_expand=1, horizon=1))
@@ -598,13 +615,22 @@ def test_actions_that_do_not_fit_are_refused_naming_both_spaces(tmp_path):
     tt.check_fit(ints, "CartPole-v1")  # the fitting case passes
 
 
-def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_path, capsys):
+def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_path, capsys, monkeypatch):
     path = _pendulum_file(tmp_path, drop=("next_observations",))  # not used outside goal relabelling
     out = tt.main(_tiny_args(tmp_path, dataset=path, train_steps=20, log_every=10))
     printed = capsys.readouterr().out.splitlines()
     assert "without --env-id: the model is trained and saved, not evaluated" in printed[0]
     assert "eval_return" not in out
-    args = tt.parse_args(["--resume", os.path.join(out["run_dir"], "checkpoint.pt"), "--eval-only",
+    os.remove(path)  # evaluation needs the model and the env, not the data
+    monkeypatch.setattr(tt, "load_data", _no_dataset)
+    ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
+    for env_id, says in (([], "--eval-only: --env-id names the env to evaluate"),  # nowhere to evaluate
+                         (["--env-id", "CartPole-v1"], "--env-id CartPole-v1: its transitions are not the 6 "
+                                                       "tokens of")):  # 4 + 1 + 2 against Pendulum's 3 + 1 + 2
+        with pytest.raises(SystemExit):
+            tt.parse_args(["--resume", ckpt, "--eval-only", *env_id])
+        assert says in capsys.readouterr().err
+    args = tt.parse_args(["--resume", ckpt, "--eval-only",
                           "--env-id", "Pendulum-v1", "--eval-episodes", "1", "--run-dir", str(tmp_path / "ev")])
     assert args.dataset == path  # the checkpoint's dataset, not the built-in default
     result = tt.main(args)
@@ -708,3 +734,40 @@ def test_each_episode_of_a_batch_executes_its_own_best_beam(monkeypatch):
     monkeypatch.setattr(torch, "multinomial", lambda probs, n: (torch.arange(len(probs)) // 2)[:, None])
     assert planner.plan([[], []], np.zeros((2, 1))).tolist() == [[1], [1]]
     assert fed[0] == [0, 0, 1, 1]  # rows 0, 1: beam 0 of episodes 0, 1; rows 2, 3: beam 1
+
+
+def _fed_tokens(task, schedule):
+    """The tokens each planner feeds (one row: beam 1, expansion 1, horizon 2, s and a one token each, 3 bins), with
+    a stubbed model: the prefix's logits put the action on bin 1, the i-th fed token's logits are schedule[i]."""
+    edges = torch.tensor([[-3.0, -1.0, 1.0, 3.0]] * 4, dtype=torch.float64)  # every dim: centres -2, 0, 2
+    args = tt.Args(**{**TINY, "horizon": 2, "beam_width": 1, "n_expand": 1, "n_bins": 3, "task": task})
+    planner = tt.Planner(None, tt.Discretizer.from_state_dict({"edges": edges}), args, obs_dim=1, act_dim=1,
+                         device="cpu")
+    fed, following = [], iter(torch.log(torch.tensor(schedule))[:, None])
+    planner.prefix = lambda contexts, obs, goals=None: (torch.log(torch.tensor([[1e-6, 1.0, 1e-6]])), History())
+    planner.step = lambda tokens, cache: fed.append(int(tokens[0])) or next(following)
+    action = (planner.plan if task == "offline_rl" else planner.imitate)([[]], np.zeros((1, 1)))
+    return fed, action.tolist(), planner
+
+
+# likeliest bins of the logits that follow each fed token: r 2, V 1, s' 2, a 0, r 2, V 1
+SCHEDULE = [[0.2, 0.3, 0.5], [0.2, 0.6, 0.2], [0.1, 0.2, 0.7], [1.0, 1e-6, 1e-6], [0.2, 0.3, 0.5], [0.2, 0.6, 0.2]]
+
+
+def test_the_planners_feed_each_token_of_a_transition_in_order():
+    # offline RL (the reference's beam_plan): a_0 sampled (bin 1, all its mass), then r_0 and V_0 as their likeliest
+    # bins, s_1 greedily, a_1 (bin 0), r_1; the last V is predicted, never fed (its output would be s_2's)
+    fed, action, _ = _fed_tokens("offline_rl", SCHEDULE)
+    assert fed == [1, 2, 1, 2, 0, 2] and action == [[1]]
+    # imitation's beam search over a, r, V, s', a, r, V: each V is fed as the placeholder bin 0 and left unscored,
+    # although its logits favour bin 1; the search ends at the last V, which is not fed
+    fed, action, _ = _fed_tokens("imitation", SCHEDULE)
+    assert fed == [1, 2, 0, 2, 0, 2] and action == [[1]]
+
+
+def test_a_real_transition_enters_the_context_with_the_bin_of_a_zero_value():
+    edges = torch.tensor([[-3.0, -1.0, 1.0, 3.0]] * 3 + [[-1.0, -0.5, 0.5, 1.0]], dtype=torch.float64)
+    disc = tt.Discretizer.from_state_dict({"edges": edges})
+    planner = tt.Planner(None, disc, tt.Args(**{**TINY, "n_bins": 3}), obs_dim=1, act_dim=1, device="cpu")
+    # s = -2.5 (bin 0), a = 0.4 (bin 1), r = 2.9 (bin 2); V's placeholder is the bin holding 0: [-0.5, 0.5) is bin 1
+    assert planner.context_entry(np.array([-2.5]), 0.4, 2.9).tolist() == [0, 1, 2, 1]

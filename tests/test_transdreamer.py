@@ -12,6 +12,7 @@ import torch
 
 import envs
 import transdreamer as td
+from benchmarks.transdreamer_vs_dreamer import open_loop_prediction
 
 TINY = dict(deter=32, n_layer=2, n_head=2, hidden=32, stoch=4, classes=4, cnn_depth=4, batch_size=4, seq_len=10,
             horizon=4, imag_starts=12)
@@ -341,7 +342,7 @@ def test_open_loop_prediction_follows_a_given_plan():
     agent, _ = _agent_and_batch()
     env = envs.make_env("HiddenOrderBalls-v0", **td.env_kwargs(agent.args))  # the default egocentric view
     plan = [1, 1, 2, 0, 3, 3]
-    real, pred = td.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
     obs, _ = env.reset(seed=4)
     expected = [obs] + [env.step(a)[0] for a in plan]
     assert real.shape == pred.shape == (len(plan) + 1, 3, 14, 14) and pred.dtype == np.uint8  # 7 x 7 cells of 2 px
@@ -584,7 +585,7 @@ def test_open_loop_prediction_equals_the_parallel_context():
     agent, _ = _agent_and_batch()
     env = envs.make_env("HiddenOrderBalls-v0", **td.env_kwargs(agent.args))
     plan = [1, 1, 2, 0, 3, 3, 0, 0]
-    real, pred = td.open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
+    real, pred = open_loop_prediction(agent, env, "cpu", seed=4, context=3, steps=30, plan=plan)
     tssm, wm, T = agent.wm.tssm, agent.wm, len(plan) + 1
     with torch.no_grad():
         actions = torch.cat([torch.zeros(1, 4), torch.eye(4)[plan]])[None]  # prev_action rows

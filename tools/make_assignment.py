@@ -24,6 +24,7 @@ import subprocess
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 INSTRUCTOR_ONLY = ("tools/mutants.py",)  # never in a student copy: it quotes the correct lines
+HANDOUT = os.path.join(ROOT, "docs", "assignments.md")  # always in the copy: what it shows is given, not an answer
 
 # name: (script, functions to write, the grading tests' file and -k expression); docs/assignments.md explains each
 ASSIGNMENTS = {
@@ -98,13 +99,15 @@ def _functions(tree):
 
 def answer_lines(source, names):
     """The lines of the bodies that `blank(source, names)` removes, whitespace-normalised, of 20 characters or more,
-    except those the blanked script still shows elsewhere (a boilerplate line of another function)."""
+    except those the blanked script still shows elsewhere (a boilerplate line of another function) and those the
+    handout gives (`with frozen(self.wm):`)."""
     lines, removed = source.splitlines(), set()
     for name, node in _functions(ast.parse(source)):
         if name in names:
             first = _body_start(node)
             removed |= {_norm(line) for line in lines[first:node.end_lineno]}
-    return {line for line in removed if len(line) >= 20} - leaking(blank(source, names), removed)
+    shown = blank(source, names) + "\n" + open(HANDOUT, encoding="utf-8").read()
+    return {line for line in removed if len(line) >= 20} - leaking(shown, removed)
 
 
 def leaking(text, answers):
