@@ -110,6 +110,15 @@ def answer_lines(source, names):
     return {line for line in removed if len(line) >= 20} - leaking(shown, removed)
 
 
+def answer_size(script, names):
+    """Lines of code (no blank or comment-only line) of the bodies that `blank` removes: the answer's size."""
+    source = open(os.path.join(ROOT, script)).read()
+    lines, tree = source.splitlines(), ast.parse(source)
+    nodes = [find_function(tree, name) for name in names]
+    body = [line for n in nodes for line in lines[_body_start(n):n.end_lineno]]
+    return sum(1 for line in body if line.strip() and not line.strip().startswith("#"))
+
+
 def leaking(text, answers):
     """The answer lines that some line of `text` contains."""
     norm = [_norm(line) for line in text.splitlines()]
@@ -189,7 +198,8 @@ def main():
     o = p.parse_args()
     if o.list:
         for name, (script, functions, tests, expr) in ASSIGNMENTS.items():
-            print(f"{name}: {script} {' '.join(functions)}\n    grade: python -m pytest {tests} -k \"{expr}\"")
+            print(f"{name}: {script} {' '.join(functions)} ({answer_size(script, functions)} lines of code in the "
+                  f"reference's bodies)\n    grade: python -m pytest {tests} -k \"{expr}\"")
         return
     if o.assignment:
         if o.script:
