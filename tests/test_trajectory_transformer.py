@@ -756,13 +756,13 @@ SCHEDULE = [[0.2, 0.3, 0.5], [0.2, 0.6, 0.2], [0.1, 0.2, 0.7], [1.0, 1e-6, 1e-6]
 
 def test_the_planners_feed_each_token_of_a_transition_in_order():
     # offline RL (the reference's beam_plan): a_0 sampled (bin 1, all its mass), then r_0 and V_0 as their likeliest
-    # bins, s_1 greedily, a_1 (bin 0), r_1; the last V is predicted, never fed (its output would be s_2's)
-    fed, action, _ = _fed_tokens("offline_rl", SCHEDULE)
-    assert fed == [1, 2, 1, 2, 0, 2] and action == [[1]]
+    # bins, s_1 greedily, a_1 (bin 0), r_1; the last V need not be fed (its output, s_2's first token, is unused)
+    fed, action, _ = _fed_tokens("offline_rl", SCHEDULE + [[1.0, 1.0, 1.0]])
+    assert fed[:6] == [1, 2, 1, 2, 0, 2] and len(fed) <= 7 and action == [[1]]
     # imitation's beam search over a, r, V, s', a, r, V: each V is fed as the placeholder bin 0 and left unscored,
-    # although its logits favour bin 1; the search ends at the last V, which is not fed
-    fed, action, _ = _fed_tokens("imitation", SCHEDULE)
-    assert fed == [1, 2, 0, 2, 0, 2] and action == [[1]]
+    # although its logits favour bin 1; the search ends at the last V (feeding it is allowed, and unused)
+    fed, action, _ = _fed_tokens("imitation", SCHEDULE + [[1.0, 1.0, 1.0]])
+    assert fed[:6] == [1, 2, 0, 2, 0, 2] and len(fed) <= 7 and action == [[1]]
 
 
 def test_a_real_transition_enters_the_context_with_the_bin_of_a_zero_value():
