@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
+from tools import grade, mutants
 from tools import make_assignment as ma
-from tools import mutants
 
 ROOT = ma.ROOT
 
@@ -129,3 +129,16 @@ def test_grading_marks_each_submission_by_function_and_survives_broken_ones(tmp_
     assert rows["loops"]["passed"] == "0" and "ran past 5.0 s" in rows["loops"]["first failure"]
     done = subprocess.run([sys.executable, tool, "nope", str(tmp_path / "right")], capture_output=True, text=True)
     assert done.returncode == 2 and "exercise" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_grading_finds_each_functions_tests_once_per_state_of_the_code(tmp_path, monkeypatch):
+    (tmp_path / "a.py").write_text("x = 1\n")
+    monkeypatch.setattr(grade.ma, "ROOT", str(tmp_path))
+    found = []
+    monkeypatch.setattr(grade, "tests_of_each_function", lambda *args: found.append(1) or {"f": ["test_f"]})
+    for _ in range(2):  # the second run reads the first's list
+        assert grade.known_tests(None, ["a.py"], "envs", 5.0, None) == {"f": ["test_f"]}
+    assert len(found) == 1
+    (tmp_path / "a.py").write_text("x = 2\n")  # changed code: its tests are found again
+    grade.known_tests(None, ["a.py"], "envs", 5.0, None)
+    assert len(found) == 2 and len(os.listdir(tmp_path / "runs" / "grades")) == 2

@@ -7,7 +7,8 @@ For exercise NAME of docs/assignments.md (`make_assignment.py --list` names them
 student's copy of the exercise's script (or a folder holding it). Each of the exercise's functions is graded on its
 own: the student's version of that one function goes into a fresh copy of this repository, the other functions
 stay the reference ones, and the tests that grade it run there, never the student's tests. The tests that grade a
-function are the exercise's tests that fail when that function alone is blanked, found first on the reference.
+function are the exercise's tests that fail when that function alone is blanked, found first on the reference and
+kept in runs/grades/ for later runs on the same code.
 
 A submission that does not parse, lacks a function, raises, or loops forever (`--time-limit` seconds per test)
 loses that function's marks and nothing else (the per-test limit needs a Unix signal; on Windows only the
@@ -18,6 +19,8 @@ failure's message) and writes it as CSV (`--csv`, default runs/grades/NAME.csv).
 import argparse
 import ast
 import csv
+import hashlib
+import json
 import os
 import shutil
 import subprocess
@@ -122,6 +125,24 @@ def tests_of_each_function(work, files, exercise, time_limit, pool):
     return {name: sorted(t for t, failure in run.result().items() if failure) for name, run in zip(functions, runs)}
 
 
+def known_tests(work, files, exercise, time_limit, pool):
+    """tests_of_each_function, kept in runs/grades/ under a digest of the repository's code and tests: a later
+    grading run of the unchanged repository skips finding them (the larger part of grading one submission)."""
+    digest = hashlib.sha256(f"{exercise} {sys.version}".encode())
+    for rel in sorted(files):
+        digest.update(rel.encode() + open(os.path.join(ma.ROOT, rel), "rb").read())
+    path = os.path.join(ma.ROOT, "runs", "grades", f".tests_{exercise}_{digest.hexdigest()[:16]}.json")
+    try:
+        return json.load(open(path))
+    except (OSError, ValueError):
+        tests = tests_of_each_function(work, files, exercise, time_limit, pool)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path + ".tmp", "w") as f:
+            json.dump(tests, f)
+        os.replace(path + ".tmp", path)  # atomic: a stopped run leaves no half-written list
+        return tests
+
+
 def grade_one(work, files, exercise, path, tests, time_limit, pool):
     """Rows (student, function, passed, total, first failure) of one submission, its functions graded at once."""
     script, functions, test_file, _ = ma.ASSIGNMENTS[exercise]
@@ -158,7 +179,7 @@ def grade(exercise, submissions, time_limit=10.0, jobs=2):
     files = [f for f in ma.repository_files()  # the code and the test settings: what the tests import
              if (f.endswith(".py") or f == "pyproject.toml") and f not in ma.INSTRUCTOR_ONLY]
     with tempfile.TemporaryDirectory() as work, ThreadPoolExecutor(jobs) as pool:
-        tests = tests_of_each_function(work, files, exercise, time_limit, pool)
+        tests = known_tests(work, files, exercise, time_limit, pool)
         return [row for path in submissions for row in grade_one(work, files, exercise, path, tests, time_limit, pool)]
 
 
