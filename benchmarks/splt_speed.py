@@ -52,8 +52,8 @@ def main():
     if flags.threads:
         torch.set_num_threads(flags.threads)
     if flags.evaluation:
-        print(f"| evaluation | in one batch | one at a time | speed-up | mean return, batched / one at a time | the same "
-              f"episodes |  ({torch.get_num_threads()} torch threads)")
+        print("| evaluation | in one batch | one at a time | speed-up | mean return, batched / one at a time | "
+              f"the same episodes |  ({torch.get_num_threads()} torch threads)")
         print("| --- | --- | --- | --- | --- | --- |")
         return time_evaluation()
     data = envs.car_following_dataset(20_000, seed=0)

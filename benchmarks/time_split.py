@@ -77,8 +77,9 @@ def instrument(split, module):
                   "actor-critic"),
                  (agent, "act", "acting"), (module, "evaluate", "evaluation")]
     else:
-        wraps = [(module, "load_data", "data"), (module.Windows, "__init__", "data"), (module, "batch_loss", "training"),
-                 (torch.Tensor, "backward", "training"), (torch.optim.AdamW, "step", "training"),
+        wraps = [(module, "load_data", "data"), (module.Windows, "__init__", "data"),
+                 (module, "batch_loss", "training"), (torch.Tensor, "backward", "training"),
+                 (torch.optim.AdamW, "step", "training"),
                  (module, "evaluate", "evaluation")]
         if module is trajectory_transformer:
             wraps += [(module, "episode_transitions", "data"), (module.Discretizer, "__init__", "data")]
@@ -87,7 +88,8 @@ def instrument(split, module):
 
 def measure(name):
     """Seconds per label of one short run of `name` at one thread, and the run's total."""
-    module = globals()[name]
+    module = {"dreamer": dreamer, "transdreamer": transdreamer, "trajectory_transformer": trajectory_transformer,
+              "splt": splt}[name]
     split = Split()
     originals = instrument(split, module)
     try:

@@ -115,7 +115,8 @@ def acting_and_evaluation():
         agent = cls(copies[0].observation_space.shape, 4, True, args).eval()
         batched = timed(lambda: module.evaluate(agent, copies, 50, "cpu", 0), 1) / 1000
         one = timed(lambda: module.evaluate(agent, copies[:1], 50, "cpu", 0), 1) / 1000
-        print(f"{name} evaluation, 50 episodes: one at a time {one:.2f} s, batched {batched:.2f} s: x{one / batched:.1f}")
+        print(f"{name} evaluation, 50 episodes: one at a time {one:.2f} s, batched {batched:.2f} s: "
+              f"x{one / batched:.1f}")
 
 
 if __name__ == "__main__":

@@ -100,7 +100,8 @@ def test_beam_search_finds_the_most_likely_sequence():
 
     first = torch.log(torch.tensor([[0.6, 0.4]]))
     seqs, logp = tt.beam_search(step, first, History(), 2, beam_width=2)
-    assert seqs.shape == (1, 2, 2) and seqs[0, 0].tolist() == [1, 0] and logp[0, 0].item() == pytest.approx(math.log(0.38))
+    assert seqs.shape == (1, 2, 2) and seqs[0, 0].tolist() == [1, 0]
+    assert logp[0, 0].item() == pytest.approx(math.log(0.38))
     greedy, _ = tt.beam_search(step, first, History(), 2, beam_width=1)
     assert greedy[0, 0, 0].item() == 0  # a beam of one is greedy and misses it
 
