@@ -175,27 +175,22 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
-    def forward(self, x, allowed, past=None, last=False):
-        """x (B, L, d); allowed (B, 1, L, S) bool with S = past keys + L; past (k, v) each
-        (B, nh, S - L, hs); `last`: the output at the last position only (B, 1, d)."""
+    def forward(self, x, allowed, past=None, last=False, shared=None):
+        """x (B, L, d); past (k, v) each (B, nh, P, hs), earlier keys and values that x's are appended to; `last`:
+        the output at the last position only (B, 1, d). Without `shared`, allowed (B, 1, L, P + L) masks every key.
+        With `shared`, keys and values (nh, S, hs) that all B rows may read (one new token per row, L = 1),
+        allowed (B, 1, 1, S) masks those, and each row also reads its own past and itself."""
         q, k, v = self.heads(x)
         if last:
             q, x, allowed = q[:, :, -1:], x[:, -1:], allowed[..., -1:, :]
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
-        return self.out(x, F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)), (k, v)
-
-    def forward_shared(self, x, shared, shared_ok, past):
-        """One new token per start, x (K, 1, d): attention over the keys and values `shared`
-        (nh, S, hs) where shared_ok (K, 1, 1, S), and over its own earlier tokens past (k, v)
-        (K, nh, i, hs) and itself."""
-        q, k, v = self.heads(x)
-        k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        if shared is None:
+            return self.out(x, F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)), (k, v)
         S = shared[0].shape[1]
-        to_shared = torch.einsum("kqhd,hsd->khqs", q.transpose(1, 2), shared[0])  # (K, nh, 1, S)
-        score = torch.cat([to_shared.masked_fill(~shared_ok, -1e9), q @ k.transpose(2, 3)], 3)
-        score = score / q.shape[-1] ** 0.5  # (K, nh, 1, S + i + 1)
-        w = score.softmax(-1)
+        to_shared = torch.einsum("kqhd,hsd->khqs", q.transpose(1, 2), shared[0])  # (B, nh, 1, S)
+        score = torch.cat([to_shared.masked_fill(~allowed, -1e9), q @ k.transpose(2, 3)], 3)
+        w = (score / q.shape[-1] ** 0.5).softmax(-1)  # (B, nh, 1, S + P + 1)
         y = torch.einsum("khqs,hsd->khqd", w[..., :S], shared[1]) + w[..., S:] @ v
         return self.out(x, y), (k, v)
 
@@ -234,15 +229,12 @@ class TSSM(nn.Module):
     def transformer(self, tokens, pos, allowed, cache=None, shared=None, last=False):
         """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: each block's
         earlier keys and values; shared: each block's keys and values that all B rows may read
-        (Block.forward_shared); `last`: the output at the last position only. Returns outputs
+        (Block.forward's `shared`); `last`: the output at the last position only. Returns outputs
         (B, L or 1, d) and the cache extended by the tokens."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
-            past = None if cache is None else cache[i]
-            if shared is None:
-                x, present = block(x, allowed, past, last=last and i == len(self.blocks) - 1)
-            else:
-                x, present = block.forward_shared(x, shared[i], allowed, past)
+            x, present = block(x, allowed, None if cache is None else cache[i], last=last and i == len(self.blocks) - 1,
+                               shared=None if shared is None else shared[i])
             layers.append(present)
         return self.ln_f(x), layers
 
