@@ -516,23 +516,23 @@ BUILT_IN = {"car_following": "CarFollowing-v0", "car_following_idm": "CarFollowi
 
 def load_data(args):
     """The D4RL dictionary for --dataset, and the env id to evaluate in."""
-    if args.dataset == "car_following":
-        return envs.car_following_dataset(args.dataset_steps, args.seed), "CarFollowing-v0"
-    if args.dataset == "car_following_idm":  # one careful driver (the best IDM headway) to imitate
-        data = envs.car_following_dataset(args.dataset_steps, args.seed, headway=0.4)
-        return data, "CarFollowing-v0"
-    if args.dataset == "four_rooms":
-        return envs.four_rooms_dataset(args.dataset_steps, args.seed), "FourRooms-v0"
     if args.dataset.startswith("minari:"):
         return envs.load_minari(args.dataset[len("minari:"):]), args.env_id
-    return envs.load_dataset(args.dataset), args.env_id
+    if args.dataset not in BUILT_IN:
+        return envs.load_dataset(args.dataset), args.env_id
+    if args.dataset == "four_rooms":
+        return envs.four_rooms_dataset(args.dataset_steps, args.seed), BUILT_IN[args.dataset]
+    headway = 0.4 if args.dataset == "car_following_idm" else None  # idm: one driver to imitate
+    return envs.car_following_dataset(args.dataset_steps, args.seed, headway), BUILT_IN[args.dataset]
 
 
 def env_dims(env_id, goal_dims=None):
     """The sizes of s (less the goal dims) and a in env `env_id`'s transitions (a Discrete action: 1)."""
     env = envs.make_env(env_id)
-    act = env.action_space
-    obs_dim = env.observation_space.shape[0] - (len(goal_dims) if goal_dims else 0)
+    obs, act = env.observation_space, env.action_space
+    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1, f"--env-id {env_id}: observation space "
+            f"{obs} is not a vector Box; flatten it (gymnasium.wrappers.FlattenObservation)")
+    obs_dim = obs.shape[0] - (len(goal_dims) if goal_dims else 0)
     return obs_dim, 1 if isinstance(act, gym.spaces.Discrete) else int(np.prod(act.shape))
 
 
@@ -767,7 +767,7 @@ def validate(args):
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    require(args.dataset in BUILT_IN or from_file or args.eval_only, f"--dataset must be one of "  # eval: unread
+    require(args.dataset in BUILT_IN or from_file or args.eval_only, f"--dataset must be one of "  # eval reads none
             f"{', '.join(BUILT_IN)}, minari:ID or an existing .npz file, got {args.dataset!r}")
     require(not args.env_id or ":" in args.env_id or args.env_id in gym.registry,  # now, not later
             f"--env-id: unknown environment id {args.env_id!r}")

@@ -82,8 +82,8 @@ def time_evaluation(episodes=10):
         args = tt.Args(**{**state["args"], "eval_episodes": episodes})
         disc = tt.Discretizer.from_state_dict(state["disc"])
         goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None
-        D, act_dim = disc.centers.shape[0], 1  # both envs' actions are 1-d
-        obs_dim = D - act_dim - 2
+        obs_dim, act_dim = tt.env_dims(env_id, goal_dims)
+        D = obs_dim + act_dim + 2
         model = tt.GPT(D, args.n_bins, (args.context + args.horizon) * D, args.n_layer, args.n_head, args.n_embd,
                        0.0, goal_dim=len(goal_dims) if goal_dims else 0)
         model.load_state_dict(state["model"])

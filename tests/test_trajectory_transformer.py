@@ -627,7 +627,8 @@ def test_a_file_dataset_without_an_env_says_so_first_and_is_evaluated_later(tmp_
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
     for env_id, says in (([], "--eval-only: --env-id names the env to evaluate"),  # nowhere to evaluate
                          (["--env-id", "CartPole-v1"], "--env-id CartPole-v1: its transitions are not the 6 "
-                                                       "tokens of")):  # 4 + 1 + 2 against Pendulum's 3 + 1 + 2
+                                                       "tokens of"),  # 4 + 1 + 2 against Pendulum's 3 + 1 + 2
+                         (["--env-id", "FrozenLake-v1"], "observation space Discrete(16) is not a vector Box")):
         with pytest.raises(SystemExit):
             tt.parse_args(["--resume", ckpt, "--eval-only", *env_id])
         assert says in capsys.readouterr().err
@@ -748,7 +749,7 @@ def _fed_tokens(task, schedule):
     planner.prefix = lambda contexts, obs, goals=None: (torch.log(torch.tensor([[1e-6, 1.0, 1e-6]])), History())
     planner.step = lambda tokens, cache: fed.append(int(tokens[0])) or next(following)
     action = (planner.plan if task == "offline_rl" else planner.imitate)([[]], np.zeros((1, 1)))
-    return fed, action.tolist(), planner
+    return fed, action.tolist()
 
 
 # likeliest bins of the logits that follow each fed token: r 2, V 1, s' 2, a 0, r 2, V 1
@@ -758,11 +759,11 @@ SCHEDULE = [[0.2, 0.3, 0.5], [0.2, 0.6, 0.2], [0.1, 0.2, 0.7], [1.0, 1e-6, 1e-6]
 def test_the_planners_feed_each_token_of_a_transition_in_order():
     # offline RL (the reference's beam_plan): a_0 sampled (bin 1, all its mass), then r_0 and V_0 as their likeliest
     # bins, s_1 greedily, a_1 (bin 0), r_1; the last V need not be fed (its output, s_2's first token, is unused)
-    fed, action, _ = _fed_tokens("offline_rl", SCHEDULE + [[1.0, 1.0, 1.0]])
+    fed, action = _fed_tokens("offline_rl", SCHEDULE + [[1.0, 1.0, 1.0]])
     assert fed[:6] == [1, 2, 1, 2, 0, 2] and len(fed) <= 7 and action == [[1]]
     # imitation's beam search over a, r, V, s', a, r, V: each V is fed as the placeholder bin 0 and left unscored,
     # although its logits favour bin 1; the search ends at the last V (feeding it is allowed, and unused)
-    fed, action, _ = _fed_tokens("imitation", SCHEDULE + [[1.0, 1.0, 1.0]])
+    fed, action = _fed_tokens("imitation", SCHEDULE + [[1.0, 1.0, 1.0]])
     assert fed[:6] == [1, 2, 0, 2, 0, 2] and len(fed) <= 7 and action == [[1]]
 
 
