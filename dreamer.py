@@ -434,18 +434,16 @@ class Dreamer(nn.Module):
         h, z = self.wm.rssm.initial(n, device)
         return h, z, torch.zeros(n, self.act_dim, device=device)
 
-    def with_action(self, state, action):
-        """The acting state after executing `action` (n, A) instead of the chosen one."""
-        return (*state[:2], action)
-
     @torch.no_grad()
-    def act(self, obs, state, explore):
+    def act(self, obs, state, explore, action=None):
         """Update the belief with real observations (n, ...) and choose actions (n, A) in [-1, 1]
-        or one-hot. Returns the actions and the state (h_t, z_t, a_t)."""
+        or one-hot; or execute `action` (A,) (the random prefill; the same random draws either way).
+        Returns the actions and the state (h_t, z_t, a_t)."""
         h, z, prev_action = state
         h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
         feat = torch.cat([h, z], -1)
-        action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        chosen = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        action = chosen if action is None else torch.as_tensor(action, device=z.device)[None]
         return action, (h, z, action)
 
 
@@ -564,8 +562,7 @@ def evaluate(agent, eval_envs, episodes, device, seed):
 # ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
               "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",
-              "actor_loss", "critic_loss",
-              "actor_entropy", "imag_return"]
+              "actor_loss", "critic_loss", "actor_entropy", "imag_return"]
 
 
 def save_checkpoint(path, agent, replay, counters, rng):
@@ -603,10 +600,9 @@ def main(args):
     # the env (seeded with its action space) and env copies for batched evaluation episodes
     env = make_env(args, seed=args.seed)
     eval_envs = [make_env(args) for _ in range(min(args.eval_episodes, 50))]
-    space = env.action_space
+    space, obs_shape = env.action_space, env.observation_space.shape
     discrete = isinstance(space, gym.spaces.Discrete)
     act_dim = space.n if discrete else int(np.prod(space.shape))
-    obs_shape = env.observation_space.shape
     agent = Dreamer(obs_shape, act_dim, discrete, args).to(device)
     obs_dtype = as_obs(env.observation_space.sample()).dtype
     replay = Replay(2 * args.total_steps + 2, obs_shape, obs_dtype, act_dim)
@@ -637,8 +633,7 @@ def main(args):
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
-    csv_path = os.path.join(run_dir, "metrics.csv")
-    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends
+    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
     log = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:
         log.writeheader()
@@ -647,16 +642,14 @@ def main(args):
     replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
     state = agent.initial_state(device)
     start, wall0, step0 = time.time(), counters["wall"], counters["step"]
-    ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
-    final = {}
+    ep_return, recent_returns, metrics, pending_eval, final = 0.0, [], {}, {}, {}
     # The loop: act, store the step, learn every `train_every` steps, evaluate, log, checkpoint.
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
-        # act: sampled actions, random ones while the replay fills
-        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
-        if replay.size < args.prefill:  # random prefill (the state holds the executed action)
-            action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
-            state = agent.with_action(state, action)
+        # act: sampled actions; random ones while the replay fills (the state holds those)
+        given = from_env_action(space.sample(), space) if replay.size < args.prefill else None
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True,
+                                  action=given)
         obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
         ep_return += reward
@@ -689,8 +682,7 @@ def main(args):
             row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
                    "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
                    "train_return": np.mean(recent_returns) if recent_returns else "",
-                   **pending_eval,
-                   **{k: round(v, 5) for k, v in metrics.items()}}
+                   **pending_eval, **{k: round(v, 5) for k, v in metrics.items()}}
             log.writerow(row)
             csv_file.flush()
             for k, v in metrics.items():
@@ -779,9 +771,8 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: "
+            f"{', '.join(differ)}")
 
 
 def parse_args(argv=None):
@@ -792,15 +783,14 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+        if field.type is bool:  # --flag / --no-flag, default added
             parser.add_argument(flag(field.name), dest=field.name, default=field.default,
                                 help=help_, action=argparse.BooleanOptionalAction)
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            help_ += "" if field.default == "" else f" (default: {field.default})"
-            metavar = None if field.name in CHOICES else kind.__name__.upper()
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
+            continue
+        help_ += "" if field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
+                            default=field.default, help=help_, choices=CHOICES.get(field.name),
+                            metavar=field.type.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -115,8 +115,7 @@ class Block(nn.Module):
         self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
         self.attn = SelfAttention(n_embd, n_head, dropout)
         self.mlp = nn.Sequential(nn.Linear(n_embd, 4 * n_embd), nn.GELU(),
-                                 nn.Linear(4 * n_embd, n_embd),
-                                 nn.Dropout(dropout))
+                                 nn.Linear(4 * n_embd, n_embd), nn.Dropout(dropout))
 
     def forward(self, x, allowed, cache=None, layer=0):
         x = x + self.attn(self.ln_1(x), allowed, cache, layer)
@@ -124,9 +123,8 @@ class Block(nn.Module):
 
 
 class Transformer(nn.Module):
-    """Embedded tokens (B, L, C) at positions start.. start+L-1 -> outputs (B, L, C). Causal: token
-    t sees tokens <= t (and a cache of earlier keys/values); non-causal: every valid token sees
-    every valid token."""
+    """Embedded tokens (B, L, C) at positions start .. start+L-1 -> outputs (B, L, C). Causal:
+    token t sees tokens <= t (and cached keys); non-causal: every valid token sees all."""
 
     def __init__(self, obs_dim, act_dim, n_tokens, n_layer, n_head, n_embd, dropout, causal):
         super().__init__()
@@ -139,11 +137,9 @@ class Transformer(nn.Module):
         self.ln_f = nn.LayerNorm(n_embd)
 
     def embed(self, obs=None, act=None):
-        """z-scored states (B, T, N) and actions (B, T, M) -> interleaved tokens (B, 2T, C): s_0,
-        a_0, s_1, ... With only one of the two, the tokens of that kind alone (used when planning
-        appends one token)."""
-        pairs = ((self.obs_embed, obs), (self.act_embed, act))
-        parts = [embed(x) for embed, x in pairs if x is not None]
+        """z-scored states (B, T, N) and actions (B, T, M) -> tokens (B, 2T, C): s_0, a_0, s_1, ...
+        With only one of the two, the tokens of that kind alone (planning appends one token)."""
+        parts = [f(x) for f, x in ((self.obs_embed, obs), (self.act_embed, act)) if x is not None]
         x = torch.stack(parts, 2).flatten(1, 2) if len(parts) == 2 else parts[0]
         return self.embed_ln(x)
 
@@ -153,14 +149,11 @@ class Transformer(nn.Module):
         holds the keys of positions < start and takes x's. Returns (outputs, cache)."""
         B, L, _ = x.shape
         x = x + self.pos[start:start + L] + (0 if offset is None else offset)
-        S = start + L
-        if self.causal and L > 1:
-            keys = torch.arange(S, device=x.device)
-            allowed = keys[None, :] <= keys[start:, None]
-        elif self.causal:  # one new token sees every earlier one: no mask
-            allowed = None
+        if self.causal:  # query i (at start + i) sees keys <= start + i; a lone new token sees all
+            allowed = torch.ones(L, start + L, dtype=torch.bool, device=x.device).tril(start)
+            allowed = None if L == 1 else allowed
         else:
-            allowed = valid[:, None, None, :] if valid is not None else None
+            allowed = None if valid is None else valid[:, None, None, :]
         x = self.drop(x)
         for i, block in enumerate(self.blocks):
             x = block(x, allowed, cache, i)
@@ -171,13 +164,11 @@ class Transformer(nn.Module):
 
 class KVCache:
     """A decoder's keys and values while planning, preallocated (layers, 2, rows, heads, tokens,
-    head size) and written in place: a new token costs its own position, never a copy of the
-    past."""
+    head size) and written in place: a new token costs one position, never a copy of the past."""
 
     def __init__(self, decoder, rows):
-        C, n_head = decoder.pos.shape[1], decoder.blocks[0].attn.n_head
-        self.kv = decoder.pos.new_empty(len(decoder.blocks), 2, rows, n_head, decoder.pos.shape[0],
-                                        C // n_head)
+        (n_tokens, C), n_head = decoder.pos.shape, decoder.blocks[0].attn.n_head
+        self.kv = decoder.pos.new_empty(len(decoder.blocks), 2, rows, n_head, n_tokens, C // n_head)
         self.n = 0  # tokens cached
 
     def write(self, layer, k, v):
@@ -187,15 +178,13 @@ class KVCache:
         return self.kv[layer, 0, :, :, :n + L], self.kv[layer, 1, :, :, :n + L]
 
     def rows(self, index):
-        """Keep the rows `index` (a prefix computed once per latent code, handed to each candidate
-        that has the code); returns the cache."""
+        """Keep the rows `index`: a prefix computed once per code, handed to its candidates."""
         self.kv = self.kv.index_select(2, index)
         return self
 
 
 class SPLT(nn.Module):
-    """World and policy VAEs over trajectory windows. Normalization statistics live in buffers
-    (`stats`)."""
+    """World and policy VAEs over trajectory windows; the data's statistics are buffers."""
 
     def __init__(self, obs_dim, act_dim, stats, args):
         super().__init__()
@@ -229,34 +218,29 @@ class SPLT(nn.Module):
         return (obs - self.obs_mean) / self.obs_std, (act - self.act_mean) / self.act_std
 
     def encode(self, obs_n, act_n, valid):
-        """Window (B, T, .) z-scored, valid (B, T) bool -> world and policy logits (B, n_w), (B,
-        n_pi)."""
-        tok_valid = valid.repeat_interleave(2, 1)  # (B, 2T)
-        out = []
-        pairs = ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits))
-        for enc, head in pairs:
+        """z-scored window (B, T, .), valid (B, T) -> world, policy logits (B, n_w), (B, n_pi)."""
+        tok_valid, out = valid.repeat_interleave(2, 1), []  # (B, 2T)
+        for enc, head in ((self.world_enc, self.world_logits),
+                          (self.policy_enc, self.policy_logits)):
             h, _ = enc(enc.embed(obs_n, act_n), valid=tok_valid)
             w = tok_valid.float()[..., None]
             out.append(head((h * w).sum(1) / w.sum(1).clamp(min=1)))  # mean over the valid tokens
         return out
 
     def latent_offset(self, z, which):
-        """Bits z (B, n) -> (B, 1, C): bit k picks bits[1, k] if z_k = 1 else bits[0, k]; mean;
-        Linear + LN."""
+        """Bits z (B, n) -> (B, 1, C): bit k picks bits[z_k, k]; their mean; Linear + LN."""
         bits, combine = (self.world_bits, self.world_combine) if which == "world" else \
             (self.policy_bits, self.policy_combine)
         chosen = z[..., None] * bits[1] + (1 - z[..., None]) * bits[0]  # (B, n, C)
         return combine(chosen.mean(1))[:, None]
 
     def world_out(self, h):
-        """World decoder outputs at a_t tokens -> (z-scored next-state residual, z-scored r,
-        z-scored V)."""
+        """World decoder outputs at a_t tokens -> z-scored next-state residual, r and V."""
         y = self.world_head(h)
         return y[..., :self.obs_dim], y[..., self.obs_dim], y[..., self.obs_dim + 1]
 
     def forward(self, obs_n, act_n, valid):
-        """Teacher-forced pass over windows: latents from the encoders, predictions from the
-        decoders."""
+        """Teacher-forced windows: latents from the encoders, predictions from the decoders."""
         world_logits, policy_logits = self.encode(obs_n, act_n, valid)
         z_w, z_pi = straight_through_bits(world_logits), straight_through_bits(policy_logits)
         hp, _ = self.policy_dec(self.policy_dec.embed(obs_n, act_n),
@@ -286,8 +270,7 @@ def bernoulli_kl(logits):
 
 
 def straight_through_bits(logits):
-    """z ~ Bernoulli(sigmoid(logits)); the forward value is exactly 0/1, the gradient is that of
-    p."""
+    """z ~ Bernoulli(sigmoid(logits)): the forward value exactly 0/1, the gradient that of p."""
     p = torch.sigmoid(logits)
     return torch.bernoulli(p.detach()) + (p - p.detach())
 
@@ -316,8 +299,7 @@ def episode_length(env):
 
 
 def returns_to_go(rewards, gamma):
-    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at the last step of an
-    episode)."""
+    """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at an episode's last step)."""
     values, running = np.zeros(len(rewards), np.float64), 0.0
     for t in reversed(range(len(rewards))):
         values[t] = running
@@ -329,8 +311,7 @@ def splt_loss(out, targets, valid, action_weight, beta):
     """sum_d ((pred - target) / std)^2 per term (all already z-scored), averaged over valid steps;
     action term weighted; plus beta * sum_bits KL(Bern(p) || Bern(1/2)) averaged over the batch, for
     world and policy bits. Returns (total, dict of the pieces)."""
-    m = valid.float()
-    n = m.sum().clamp(min=1)
+    m, n = valid.float(), valid.sum().clamp(min=1)
 
     def sq(pred, target):  # (B, T[, d]) -> scalar mean over valid steps of the summed squared error
         err = (pred - target) ** 2
@@ -363,18 +344,16 @@ STATISTICS = ("obs", "act", "diff", "reward", "value")  # each has a _mean and a
 
 
 def dataset_stats(episodes):
-    """Means and standard deviations (std + 1e-6) of states, actions, next-state residuals, rewards,
-    returns."""
-    cat = {k: np.concatenate([ep[k] for ep in episodes]) for k in STATISTICS}
+    """Means and stds (+ 1e-6) of states, actions, next-state residuals, rewards, returns."""
     stats = {}
-    for k, v in cat.items():
+    for k in STATISTICS:
+        v = np.concatenate([ep[k] for ep in episodes])
         stats[k + "_mean"], stats[k + "_std"] = v.mean(0), v.std(0) + 1e-6
     return stats
 
 
 class Windows:
-    """Training windows of K transitions starting at every step of every episode; padded past its
-    end."""
+    """Windows of K transitions from every step of every episode, padded past its end."""
 
     def __init__(self, data, gamma, K):
         self.K, self.episodes = K, []
@@ -389,8 +368,7 @@ class Windows:
                       for t in range(len(ep["reward"]))]
 
     def sample(self, batch_size, rng):
-        """Dict of float tensors (B, K, .) for obs/act/diff and (B, K) for reward/value, plus valid
-        (B, K)."""
+        """Tensors (B, K, .) of obs, act, diff, (B, K) of reward, value; and valid (B, K)."""
         first = self.episodes[0]
         out = {k: np.zeros((batch_size, self.K) + first[k].shape[1:], np.float32) for k in first}
         valid = np.zeros((batch_size, self.K), bool)
@@ -437,12 +415,8 @@ class Planner:
 
     def __init__(self, model, args, action_space=None, device="cpu"):
         self.model, self.args, self.space, self.device = model, args, action_space, device
-        self.policy_codes = all_latent_codes(args.n_policy)
-        self.world_codes = all_latent_codes(args.n_world)
-        P, W = len(self.policy_codes), len(self.world_codes)
-        # Candidate row r = i * W + j pairs policy code i with world code j.
-        self.z_pi = self.policy_codes.repeat_interleave(W, 0).to(device)
-        self.z_w = self.world_codes.repeat(P, 1).to(device)
+        self.policy_codes = all_latent_codes(args.n_policy).to(device)
+        self.world_codes = all_latent_codes(args.n_world).to(device)
         self.history = []
 
     def reset(self):
@@ -456,9 +430,8 @@ class Planner:
         m, args = self.model, self.args
         P, W, E = len(self.policy_codes), len(self.world_codes), len(obs)
         R = P * W
-        codes = self.policy_codes.to(self.device), self.world_codes.to(self.device)
-        off_p = m.latent_offset(codes[0], "policy").repeat(E, 1, 1)  # row e * P + i: episode e, code i
-        off_w = m.latent_offset(codes[1], "world").repeat(E, 1, 1)  # row e * W + j
+        off_p = m.latent_offset(self.policy_codes, "policy").repeat(E, 1, 1)  # row e * P + i
+        off_w = m.latent_offset(self.world_codes, "world").repeat(E, 1, 1)  # row e * W + j
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[:, None]], 1), act_hist)
         prefix = lambda dec, n: torch.cat([dec.embed(obs_n[:, :-1], act_n),
                                            dec.embed(obs_n[:, -1:])], 1).repeat_interleave(n, 0)
@@ -651,9 +624,9 @@ def main(args):
             csv_file.flush()
             for k in ["loss", *pieces]:
                 writer.add_scalar(f"losses/{k}", row[k], step)
-            print(f"step {step} | loss {row['loss']:.4f} | action {row['action']:.3f} | "
-                  f"state {row['state']:.3f} | reward {row['reward']:.3f} | "
-                  f"value {row['value']:.3f} | {row['steps_per_s']:.1f} steps/s", flush=True)
+            shown = " | ".join(f"{k} {row[k]:.3f}" for k in ("action", "state", "reward", "value"))
+            print(f"step {step} | loss {row['loss']:.4f} | {shown} |",
+                  f"{row['steps_per_s']:.1f} steps/s", flush=True)
             totals = []
         # checkpoint: weights, optimiser and random states, written atomically
         if step % args.checkpoint_every == 0 or step == args.train_steps:
@@ -666,13 +639,12 @@ def main(args):
         model.eval()
         planner = Planner(model, args, envs.make_env(env_id).action_space, device)
         t0 = time.time()
-        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes from any checkpoint
+        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes each time
             torch.manual_seed(args.seed)
             returns, crashed, n_steps = evaluate(planner, env_id, args.eval_episodes)
         result.update(eval_return=float(np.mean(returns)), eval_crash_rate=float(np.mean(crashed)),
                       eval_seconds=time.time() - t0, eval_steps=n_steps, eval_episodes=len(returns))
-        log.writerow({"step": result["step"], "eval_return": result["eval_return"],
-                      "eval_crash_rate": result["eval_crash_rate"]})
+        log.writerow({k: result[k] for k in ("step", "eval_return", "eval_crash_rate")})
         writer.add_scalar("charts/eval_return", result["eval_return"], result["step"])
         print(f"evaluation ({args.aggregate} over world codes) over {len(returns)} episodes: "
               f"return {result['eval_return']:.2f} | crash rate {result['eval_crash_rate']:.2f} | "
@@ -785,9 +757,8 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: "
+            f"{', '.join(differ)}")
 
 
 def parse_args(argv=None):
@@ -797,15 +768,14 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+        if field.type is bool:  # --flag / --no-flag, default added
             parser.add_argument(flag(field.name), dest=field.name, default=field.default,
                                 help=help_, action=argparse.BooleanOptionalAction)
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            help_ += "" if field.default == "" else f" (default: {field.default})"
-            metavar = None if field.name in CHOICES else kind.__name__.upper()
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
+            continue
+        help_ += "" if field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
+                            default=field.default, help=help_, choices=CHOICES.get(field.name),
+                            metavar=field.type.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

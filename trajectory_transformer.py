@@ -138,8 +138,8 @@ class GPT(nn.Module):
 
     `forward(bins, start, cache, goal)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory
     positions start .. start+L-1 and returns logits (B, L, n_bins). With a `Cache` the new tokens
-    attend to its keys and are added to it; a goal's tokens (B, G) go in front of the trajectory,
-    either as `goal` or written into the cache first (`encode_goal`)."""
+    attend to its keys and are added to it; a goal's tokens (B, G) go in front of the trajectory
+    (with a cache: in its first call)."""
 
     def __init__(self, D, n_bins, block_size, n_layer, n_head, n_embd, dropout, goal_dim=0):
         super().__init__()
@@ -174,24 +174,16 @@ class GPT(nn.Module):
             cache.advance(pos, allowed)
         return x
 
-    def _goal(self, goal_bins):
-        G = goal_bins.shape[1]
-        ids = goal_bins + torch.arange(G, device=goal_bins.device) * self.n_bins
-        return self.goal_tok(ids) + self.goal_pos, torch.full((G,), -1, device=goal_bins.device)
-
-    def encode_goal(self, goal_bins, cache):
-        """Write the goal's tokens (B, G) into an empty cache, in front of the trajectory."""
-        self._run(*self._goal(goal_bins), cache)
-
     def forward(self, bins, start=0, cache=None, goal=None):
         B, L = bins.shape
         if start + L > self.block_size:
             raise ValueError(f"{start + L} tokens exceed the block size {self.block_size}")
         pos = torch.arange(start, start + L, device=bins.device)
         x = self.tok(token_ids(bins, start, self.D, self.n_bins)) + self.pos[start:start + L]
-        if goal is not None:
-            goal_x, goal_pos = self._goal(goal)
-            x, pos = torch.cat([goal_x, x], 1), torch.cat([goal_pos, pos])
+        if goal is not None:  # in front, at position -1: every query sees them
+            G, dev = goal.shape[1], goal.device
+            goal_x = self.goal_tok(goal + torch.arange(G, device=dev) * self.n_bins) + self.goal_pos
+            x, pos = torch.cat([goal_x, x], 1), torch.cat([torch.full((G,), -1, device=dev), pos])
         h = self.ln_f(self._run(x, pos, cache)[:, -L:])
         heads = self.head[(pos[-L:] + 1) % self.D]  # (L, C, n_bins): the next token's dimension
         return torch.einsum("blc,lcn->bln", h, heads)
@@ -205,10 +197,10 @@ class Cache:
     parents (no copy); `keep` (beam selection) gathers the survivors' keys into one level."""
 
     def __init__(self, model, rows, room):
-        self.model, self.levels, self.next, self.spare = model, [], 0, None  # next: trajectory position
+        self.model, self.levels, self.next, self.spare = model, [], 0, None  # next: its position
         self.push(rows, room)
 
-    def push(self, rows, room):  # a new level of `rows` rows (a multiple of the last's), room for `room` keys
+    def push(self, rows, room):  # a new level: `rows` rows (a multiple of the last's), `room` keys
         m, hs = self.model, self.model.pos.shape[1] // self.model.n_head
         self.levels.append([torch.empty(len(m.blocks), 2, rows, m.n_head, room, hs, device=m.pos.device), 0])
 
@@ -222,7 +214,7 @@ class Cache:
         w = torch.cat(scores + [own], -1).softmax(-1).split([kv.shape[3] for kv, _ in levels] + [L], -1)
         out = w[-1] @ v + sum(torch.einsum("mrhls,rhsd->mrhld", p.unflatten(0, (-1, R)), kv[1]).flatten(0, 1)
                               for p, (kv, R) in zip(w, levels))
-        kv, n = self.levels[-1]  # into the top level: the keys a later query may see (the last sees all)
+        kv, n = self.levels[-1]  # into the top level: the keys a later query may see
         kv[layer, :, :, :, n:n + int(allowed[-1].sum())] = torch.stack([k, v])[:, :, :, allowed[-1]]
         return out
 
@@ -235,7 +227,7 @@ class Cache:
         rest, spare, used = self.levels[1:], self.spare, sum(n for _, n in self.levels[1:])
         self.spare, self.levels = rest[0] if rest else None, self.levels[:1]
         if spare is not None and spare[0].shape[2] == len(index) and spare[0].shape[4] >= used + room:
-            self.levels.append([spare[0], 0])  # reuse the level before last: fresh pages cost page faults
+            self.levels.append([spare[0], 0])  # reuse the level before last: fresh pages fault
         else:
             self.push(len(index), used + room)
         new = self.levels[-1]
@@ -278,8 +270,7 @@ class Discretizer:
         self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
 
     def encode(self, x, dims=None):
-        """x (..., len(dims)) -> bins; `dims` selects which fitted dimensions x holds (default:
-        all)."""
+        """x (..., len(dims)) -> bins; `dims`: the fitted dimensions x holds (default: all)."""
         x = np.asarray(x, np.float64)
         dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
         bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1
@@ -324,15 +315,13 @@ def token_weights(obs_dim, act_dim, action_weight):
 
 
 def token_ids(bins, start, D, n_bins):
-    """Vocabulary ids of bins at trajectory positions start, start+1, ...: bin + (position mod D) *
-    n_bins."""
+    """Vocabulary ids of bins at positions start, start+1, ...: bin + (position mod D) * n_bins."""
     positions = torch.arange(start, start + bins.shape[-1], device=bins.device)
     return bins + (positions % D) * n_bins
 
 
 class Windows:
-    """Training windows of `length` transitions, starting at every step of every episode; padded
-    past the end."""
+    """Windows of `length` transitions from every step of every episode, padded past its end."""
 
     def __init__(self, episodes, discretizer, length, goals=None):
         self.length, self.D = length, episodes[0].shape[1]
@@ -341,8 +330,7 @@ class Windows:
         self.index = [(e, t) for e, ep in enumerate(self.bins) for t in range(len(ep))]
 
     def sample(self, batch_size, rng):
-        """Returns bins (B, L*D) long and mask (B, L*D) float (and goal bins (B, G) for goal
-        reaching)."""
+        """Bins (B, L*D), mask (B, L*D) float and goal bins (B, G) (None without goals)."""
         bins = np.zeros((batch_size, self.length, self.D), np.int64)
         mask = np.zeros((batch_size, self.length, self.D), np.float32)
         goals = []
@@ -361,15 +349,13 @@ class Windows:
 def tt_loss(logits, targets, mask, weights):
     """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i.
 
-    logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L) is 0 on padding; weights
-    (L,)."""
+    logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L): 0 on padding; weights (L,)."""
     ce = F.cross_entropy(logits.transpose(1, 2), targets, reduction="none")  # (B, L)
     return (ce * weights * mask).sum() / mask.sum().clamp(min=1)
 
 
 def filter_cdf(logits, threshold):
-    """Inverse top-p: drop the least likely bins that together hold less than `threshold` of the
-    probability."""
+    """Inverse top-p: drop the least likely bins that together hold less than `threshold`."""
     probs = logits.softmax(-1)
     sorted_probs, _ = probs.sort(-1)  # ascending
     below = sorted_probs.cumsum(-1) < threshold
@@ -439,15 +425,14 @@ class Planner:
         states = self.disc.encode(obs, dims=range(self.obs_dim))
         bins = np.stack([np.concatenate(list(c) + [s]) for c, s in zip(contexts, states)])
         x = torch.as_tensor(bins, device=self.device)
+        if goals is not None:  # goal reaching: the goal's tokens go first
+            goals = torch.as_tensor(self.disc.encode(goals, dims=range(goals.shape[1])))
+            goals = goals.to(x.device)
         cache = Cache(self.model, len(x), x.shape[1] + (0 if goals is None else goals.shape[1]))
-        if goals is not None:
-            goal_bins = self.disc.encode(goals, dims=range(goals.shape[1]))
-            self.model.encode_goal(torch.as_tensor(goal_bins, device=self.device), cache)
-        return self.model(x, 0, cache)[:, -1], cache
+        return self.model(x, 0, cache, goals)[:, -1], cache
 
     def context_entry(self, obs, action, reward):
-        """The bins of a real transition for the context (its value token is a placeholder the model
-        never sees)."""
+        """A real transition's bins for the context; the value token a placeholder no query sees."""
         row = np.concatenate([obs, np.asarray(action, np.float64).reshape(-1), [reward]])
         return np.append(self.disc.encode(row, dims=range(self.D - 1)), self.value_bin0)
 
@@ -475,8 +460,7 @@ class Planner:
         """Offline RL (the reference's `beam_plan`): per episode the first action's bins (E,
         act_dim) of the best beam, after planning `horizon` transitions (default --horizon;
         evaluate() stops at the episode end)."""
-        args = self.args
-        H = horizon or args.horizon
+        args, H = self.args, horizon or self.args.horizon
         logits, cache = self.prefix(contexts, obs)
         E, episode = len(logits), torch.arange(len(logits), device=self.device)
         rewards = torch.zeros(E, H + 1, device=self.device)  # r_0 .. r_t, then V_t, then zeros
@@ -537,8 +521,7 @@ def env_dims(env_id, goal_dims=None):
 
 
 def make_optimizer(model, args):
-    """AdamW with weight decay on matrices only (linear weights and the output heads), as in
-    minGPT."""
+    """AdamW with weight decay on matrices only (linear weights and the output heads), as minGPT."""
     decay = [p for n, p in model.named_parameters()
              if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
     decay.append(model.head)
@@ -715,7 +698,7 @@ def main(args):
         model.eval()
         planner = Planner(model, disc, args, obs_dim, act_dim, device)
         t0 = time.time()
-        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes from any checkpoint
+        with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes each time
             torch.manual_seed(args.seed)
             returns, successes, n_steps = evaluate(planner, env_id, args, obs_dim, goal_dims)
         result.update(eval_return=float(np.mean(returns)), eval_success=float(np.mean(successes)),
@@ -803,13 +786,11 @@ def validate(args):
 
 def check_fit(data, env_id):
     """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""
-    env = envs.make_env(env_id)
-    obs, act, name = env.observation_space, env.action_space, f"--env-id {env_id}"
+    obs, name = (env_dims(env_id)[0],), f"--env-id {env_id}"
+    act = envs.make_env(env_id).action_space
     rows, actions = data["observations"].shape[1:], data["actions"].reshape(len(data["actions"]), -1)
-    require(isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1, f"{name}: observation space "
-            f"{obs} is not a vector Box; flatten it (gymnasium.wrappers.FlattenObservation)")
-    require(rows == obs.shape, f"--dataset: observations of shape {rows} do not fit {name}, whose "
-            f"observations have shape {obs.shape}")
+    require(rows == obs, f"--dataset: observations of shape {rows} do not fit {name}, whose "
+            f"observations have shape {obs}")  # env_dims: they are vectors
     if isinstance(act, gym.spaces.Discrete):  # one integer per row, each a value of the space
         values = set(actions[:, 0].tolist())
         ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
@@ -841,9 +822,8 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: "
+            f"{', '.join(differ)}")
     if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
         raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "
                          f"{saved['context'] + saved['horizon']} transitions {args.resume} was trained on")
@@ -856,15 +836,14 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+        if field.type is bool:  # --flag / --no-flag, default added
             parser.add_argument(flag(field.name), dest=field.name, default=field.default,
                                 help=help_, action=argparse.BooleanOptionalAction)
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            help_ += "" if field.default == "" else f" (default: {field.default})"
-            metavar = None if field.name in CHOICES else kind.__name__.upper()
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
+            continue
+        help_ += "" if field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
+                            default=field.default, help=help_, choices=CHOICES.get(field.name),
+                            metavar=field.type.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -180,7 +180,9 @@ class Block(nn.Module):
         the output at the last position only (B, 1, d). Without `shared`, allowed (B, 1, L, P + L) masks every key.
         With `shared`, keys and values (nh, S, hs) that all B rows may read (one new token per row, L = 1),
         allowed (B, 1, 1, S) masks those, and each row also reads its own past and itself."""
-        q, k, v = self.heads(x)
+        B, L, d = x.shape
+        q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)  # (B, nh, L, hs)
+                   for t in self.qkv(self.ln_1(x)).split(d, 2))
         if last:
             q, x, allowed = q[:, :, -1:], x[:, -1:], allowed[..., -1:, :]
         if past is not None:
@@ -193,12 +195,6 @@ class Block(nn.Module):
         w = (score / q.shape[-1] ** 0.5).softmax(-1)  # (B, nh, 1, S + P + 1)
         y = torch.einsum("khqs,hsd->khqd", w[..., :S], shared[1]) + w[..., S:] @ v
         return self.out(x, y), (k, v)
-
-    def heads(self, x):
-        """Queries, keys and values (B, nh, L, hs) of x (B, L, d)."""
-        B, L, d = x.shape
-        return (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
-                for t in self.qkv(self.ln_1(x)).split(d, 2))
 
     def out(self, x, y):
         """The residual stream after attention output y (B, nh, L, hs): projection, then the MLP."""
@@ -416,51 +412,35 @@ class TransDreamer(nn.Module):
                 "a_hist": batch["prev_action"][b, 1:C + 1], "is_first": batch["is_first"][b, :C + 1],
                 "kv": [(k[:, :, :C].detach(), v[:, :, :C].detach()) for k, v in states["kv"]]}
 
-    def imagine(self, start, cache=True):
-        """Roll the TSSM forward `horizon` steps from the starts with actor actions, one token per
-        step.
+    def imagine(self, start):
+        """Roll the TSSM forward `horizon` steps from the starts with actor actions, a token a step.
 
-        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s +
-        1]). Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. With
-        `cache`, each new token reads the windows' keys and values (from `start`, masked to its own
-        window's history) and those of its earlier imagined tokens; without it the whole sequence
-        is recomputed every step (the reference's way). Both give the same states if `start` was
-        computed with the current weights, as update() does.
+        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s+1]).
+        Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. The new token
+        reads the windows' keys and values (from `start`, masked to its own window's history) and
+        those of its earlier imagined tokens: the states of recomputing the whole sequence every
+        step (the reference's way) if `start` holds the current weights' keys, as update() makes.
         Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
-        K, C = start["z_hist"].shape[:2]
-        dev = start["z"].device
+        (B, nh, C, hs), K, dev = start["kv"][0][0].shape, len(start["t"]), start["z"].device
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
         same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
         key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # real history
-        if cache:  # every window's context keys (nh, B * C, hs); a start reads its own history only
-            B, nh, _, hs = start["kv"][0][0].shape
-            shared = [tuple(x.transpose(0, 1).reshape(nh, B * C, hs) for x in kv) for kv in start["kv"]]
-            own = torch.arange(B, device=dev)[None, :, None] == start["b"][:, None, None]  # (K, B, 1)
-            shared_ok = (own & key_ok[:, None]).reshape(K, 1, 1, B * C)
-            empty = torch.zeros(K, nh, 0, hs, device=dev)
-            layers = [(empty, empty) for _ in tssm.blocks]  # the imagined tokens' keys and values
-        else:
-            context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d)
-            ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), episode_mask(start["is_first"][:, :C])
-        h, z, tokens = start["h"], start["z"], []
+        # every window's context keys (nh, B * C, hs); a start reads its own window's history only
+        shared = [tuple(x.transpose(0, 1).reshape(nh, B * C, hs) for x in kv) for kv in start["kv"]]
+        own = torch.arange(B, device=dev)[None, :, None] == start["b"][:, None, None]  # (K, B, 1)
+        shared_ok = (own & key_ok[:, None]).reshape(K, 1, 1, B * C)
+        empty = torch.zeros(K, nh, 0, hs, device=dev)
+        layers = [(empty, empty) for _ in tssm.blocks]  # the imagined tokens' keys and values
+        h, z = start["h"], start["z"]
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for i in range(H):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
             action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
             logp = dist.log_prob(action)
-            tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at t + i
-            new_pos = start["t"][:, None] + torch.arange(i + 1, device=dev)
-            if cache:
-                out, layers = tssm.transformer(tokens[-1], new_pos[:, -1:], shared_ok, layers,
-                                               shared)
-            else:
-                causal = torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril()
-                new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C),  # imagined queries
-                                      causal.expand(K, 1, -1, -1)], 3)
-                top = torch.cat([ctx_mask, torch.zeros(K, 1, C, i + 1, dtype=torch.bool, device=dev)], 3)
-                out, _ = tssm.transformer(torch.cat([context] + tokens, 1), torch.cat([ctx_pos, new_pos], 1),
-                                          torch.cat([top, new_rows], 2))
+            token = tssm.token(torch.cat([z, action], -1))[:, None]  # (K, 1, d) at position t + i
+            out, layers = tssm.transformer(token, start["t"][:, None] + i, shared_ok, layers,
+                                           shared)
             h = out[:, -1]
             z = tssm.sample(tssm.prior_net(h))
             feats.append(torch.cat([h, z], -1))
@@ -512,21 +492,17 @@ class TransDreamer(nn.Module):
         and the keys and values of all but the last token (None: none yet, or the window moved on)."""
         return torch.zeros(n, 0, self.wm.tssm.z_dim + self.act_dim, device=device), None
 
-    def with_action(self, state, action):
-        """The acting state after executing `action` (n, A) instead of the chosen one."""
-        tokens = state[0].clone()
-        tokens[:, -1, -self.act_dim:] = action
-        return tokens, state[1]
-
     @torch.no_grad()
-    def act(self, obs, state, explore):
+    def act(self, obs, state, explore, action=None):
         """Observe x_t (n, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens;
-        choose a_t (n, A) and return it with the state extended by [z_t, a_t] (the last T - 1 kept)."""
+        choose a_t (n, A), or execute `action` (A,) (the random prefill; the same random draws
+        either way), and return it with the state extended by [z_t, a_t] (the last T - 1 kept)."""
         tssm = self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training
         h, cache = self.history_state(*state)
         feat = torch.cat([h, z], -1)
-        action = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        chosen = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
+        action = chosen if action is None else torch.as_tensor(action, device=z.device)[None]
         tokens = torch.cat([state[0], torch.cat([z, action], -1)[:, None]], 1)
         if tokens.shape[1] == self.args.seq_len:  # the window moves on: every position changes
             return action, (tokens[:, 1:], None)
@@ -662,8 +638,7 @@ def evaluate(agent, eval_envs, episodes, device, seed):
 # ------------------------------------------------- logging and checkpoints ------------------------
 CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", "eval_return",
               "eval_success", "model_loss", "recon_loss", "reward_loss", "cont_loss", "kl",
-              "actor_loss", "critic_loss",
-              "actor_entropy", "imag_return"]
+              "actor_loss", "critic_loss", "actor_entropy", "imag_return"]
 
 
 def save_checkpoint(path, agent, replay, counters, rng):
@@ -701,10 +676,9 @@ def main(args):
     # the env (seeded with its action space) and env copies for batched evaluation episodes
     env = make_env(args, seed=args.seed)
     eval_envs = [make_env(args) for _ in range(min(args.eval_episodes, 50))]
-    space = env.action_space
+    space, obs_shape = env.action_space, env.observation_space.shape
     discrete = isinstance(space, gym.spaces.Discrete)
     act_dim = space.n if discrete else int(np.prod(space.shape))
-    obs_shape = env.observation_space.shape
     agent = TransDreamer(obs_shape, act_dim, discrete, args).to(device)
     obs_dtype = as_obs(env.observation_space.sample()).dtype
     replay = Replay(2 * args.total_steps + 2, obs_shape, obs_dtype, act_dim)
@@ -735,8 +709,7 @@ def main(args):
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
-    csv_path = os.path.join(run_dir, "metrics.csv")
-    csv_file = open(csv_path, "a" if args.resume else "w", newline="")  # a resumed run appends
+    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
     log = csv.DictWriter(csv_file, CSV_FIELDS)
     if csv_file.tell() == 0:
         log.writeheader()
@@ -745,16 +718,14 @@ def main(args):
     replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)
     state = agent.initial_state(device)
     start, wall0, step0 = time.time(), counters["wall"], counters["step"]
-    ep_return, recent_returns, metrics, pending_eval = 0.0, [], {}, {}
-    final = {}
+    ep_return, recent_returns, metrics, pending_eval, final = 0.0, [], {}, {}, {}
     # The loop: act, store the step, learn every `train_every` steps, evaluate, log, checkpoint.
     for step in range(counters["step"] + 1, args.total_steps + 1):
         obs = as_obs(obs)
-        # act: sampled actions, random ones while the replay fills
-        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True)
-        if replay.size < args.prefill:  # random prefill (the state holds the executed action)
-            action = torch.as_tensor(from_env_action(space.sample(), space), device=device)[None]
-            state = agent.with_action(state, action)
+        # act: sampled actions; random ones while the replay fills (the state holds those)
+        given = from_env_action(space.sample(), space) if replay.size < args.prefill else None
+        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True,
+                                  action=given)
         obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
         ep_return += reward
@@ -787,8 +758,7 @@ def main(args):
             row = {"step": step, "updates": agent.updates, "episodes": counters["episodes"],
                    "wall_min": round(wall / 60, 3), "sps": round(sps, 1),
                    "train_return": np.mean(recent_returns) if recent_returns else "",
-                   **pending_eval,
-                   **{k: round(v, 5) for k, v in metrics.items()}}
+                   **pending_eval, **{k: round(v, 5) for k, v in metrics.items()}}
             log.writerow(row)
             csv_file.flush()
             for k, v in metrics.items():
@@ -879,9 +849,8 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"--resume: {args.resume} was trained with other settings: "
-                         f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: "
+            f"{', '.join(differ)}")
 
 
 def parse_args(argv=None):
@@ -892,15 +861,14 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool or field.type == "bool":  # --flag / --no-flag, default added
+        if field.type is bool:  # --flag / --no-flag, default added
             parser.add_argument(flag(field.name), dest=field.name, default=field.default,
                                 help=help_, action=argparse.BooleanOptionalAction)
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(field.type, field.type)
-            help_ += "" if field.default == "" else f" (default: {field.default})"
-            metavar = None if field.name in CHOICES else kind.__name__.upper()
-            parser.add_argument(flag(field.name), dest=field.name, type=kind, default=field.default,
-                                help=help_, choices=CHOICES.get(field.name), metavar=metavar)
+            continue
+        help_ += "" if field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
+                            default=field.default, help=help_, choices=CHOICES.get(field.name),
+                            metavar=field.type.__name__.upper())
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -37,10 +37,10 @@ class RecomputePlanner(splt.Planner):
 
     @torch.no_grad()
     def rollout(self, obs_hist, act_hist, obs, horizon):
-        m, E = self.model, len(obs)
-        R = len(self.z_pi)
-        off_pi = m.latent_offset(self.z_pi, "policy").repeat(E, 1, 1)  # row e * R + r: episode e, candidate r
-        off_w = m.latent_offset(self.z_w, "world").repeat(E, 1, 1)
+        m, E, P, W = self.model, len(obs), len(self.policy_codes), len(self.world_codes)
+        R, z_pi, z_w = P * W, self.policy_codes.repeat_interleave(W, 0), self.world_codes.repeat(P, 1)  # r = i W + j
+        off_pi = m.latent_offset(z_pi, "policy").repeat(E, 1, 1)  # row e * R + r: episode e, candidate r
+        off_w = m.latent_offset(z_w, "world").repeat(E, 1, 1)
         obs_n, act_n = m.normalize(torch.cat([obs_hist, obs[:, None]], 1), act_hist)
         obs_seq, act_seq = obs_n.repeat_interleave(R, 0), act_n.repeat_interleave(R, 0)
         rewards = torch.zeros(E * R, horizon + 1)

@@ -42,6 +42,40 @@ def fill_replay(module, args, steps=2000):
     return replay
 
 
+def imagine_recomputed(agent, start):
+    """TransDreamer.imagine the reference's way: every step runs the start's real history and all its imagined
+    tokens through the transformer again, under one mask (its episode's history, the imagined tokens causally).
+    The same random draws in the same order as the cached `imagine`, so both give the same states."""
+    tssm, H = agent.wm.tssm, agent.args.horizon
+    K, C = start["z_hist"].shape[:2]
+    dev = start["z"].device
+    episode = start["is_first"].cumsum(1)  # (K, C + 1)
+    same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
+    key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # its real history
+    context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d): [z_s, a_s]
+    ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), transdreamer.episode_mask(start["is_first"][:, :C])
+    h, z, tokens = start["h"], start["z"], []
+    feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
+    for i in range(H):
+        dist = agent.actor.dist(feats[-1].detach())
+        action = dist.sample() if agent.discrete else dist.rsample()
+        logp = dist.log_prob(action)
+        tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at t + i
+        new_pos = start["t"][:, None] + torch.arange(i + 1, device=dev)
+        causal = torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril()
+        new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C), causal.expand(K, 1, -1, -1)], 3)
+        top = torch.cat([ctx_mask, torch.zeros(K, 1, C, i + 1, dtype=torch.bool, device=dev)], 3)
+        out, _ = tssm.transformer(torch.cat([context] + tokens, 1), torch.cat([ctx_pos, new_pos], 1),
+                                  torch.cat([top, new_rows], 2))
+        h = out[:, -1]
+        z = tssm.sample(tssm.prior_net(h))
+        feats.append(torch.cat([h, z], -1))
+        actions.append(action)
+        logps.append(logp)
+        ents.append(dist.entropy() if agent.discrete else -logp)
+    return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+
+
 def timed(fn, repeats):
     fn()  # warm-up
     t0 = time.perf_counter()
@@ -79,8 +113,8 @@ def main():
                 imag = {"RSSM, 512 starts": timed(lambda: agent.imagine({"h": h, "z": z}), flags.repeats)}
             else:
                 start = agent.start_states(states, batch, rng)
-                imag = {"cached, 256 starts": timed(lambda: agent.imagine(start, cache=True), flags.repeats),
-                        "recomputed, 256 starts": timed(lambda: agent.imagine(start, cache=False), flags.repeats)}
+                imag = {"cached, 256 starts": timed(lambda: agent.imagine(start), flags.repeats),
+                        "recomputed, 256 starts": timed(lambda: imagine_recomputed(agent, start), flags.repeats)}
         rows.append((name, update_ms, imag))
     print(f"| model | world-model update (ms) | imagination, horizon 15 (ms) |  ({torch.get_num_threads()} torch "
           f"threads, batch 16 x 32)")

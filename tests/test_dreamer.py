@@ -497,6 +497,20 @@ def test_behaviour_loss_reads_the_continuation_at_the_next_state():
     assert critic_loss.item() == pytest.approx(0.5 * (3.875 ** 2 + 0.5 * 5.5 ** 2) / 2)
 
 
+def test_an_executed_action_is_the_one_the_acting_state_keeps():
+    agent, batch = _agent_and_batch()
+    obs = batch["obs"][:1, 0]
+    torch.manual_seed(3)
+    chosen, free = agent.act(obs, agent.initial_state("cpu"), explore=True)
+    executed = np.roll(chosen[0].numpy(), 1)  # a random prefill action, not the one the actor chose
+    torch.manual_seed(3)
+    action, (h, z, a) = agent.act(obs, agent.initial_state("cpu"), explore=True, action=executed)
+    torch.testing.assert_close(h, free[0])
+    torch.testing.assert_close(z, free[1])  # the same belief from the same random draws
+    torch.testing.assert_close(a, torch.as_tensor(executed)[None])
+    torch.testing.assert_close(action, torch.as_tensor(executed)[None])
+
+
 def test_episode_start_resets_the_previous_action_too():
     agent, batch = _agent_and_batch()
     embed = agent.wm.encoder(batch["obs"].flatten(0, 1)).unflatten(0, batch["obs"].shape[:2]).detach()
@@ -528,10 +542,10 @@ def test_posterior_states_are_samples_not_the_mode():
 def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
     calls, act = [], dreamer.Dreamer.act
 
-    def recording(self, obs, state, explore):
+    def recording(self, obs, state, explore, action=None):
         if explore:  # training steps (evaluation acts with explore=False)
             calls.append([s.clone() for s in state])
-        return act(self, obs, state, explore)
+        return act(self, obs, state, explore, action)
 
     monkeypatch.setattr(dreamer.Dreamer, "act", recording)
     out = dreamer.main(_tiny_main_args(tmp_path))

@@ -190,8 +190,9 @@ def test_planner_batches_every_latent_pair_and_its_cache_equals_recomputation():
     obs_seq = torch.cat([torch.cat([h[0] for h in hist])[None].expand(32, -1, -1), states], 1)  # (32, 7, 4)
     act_seq = torch.cat([torch.cat([h[1] for h in hist])[None].expand(32, -1, -1), actions], 1)  # (32, 6, 1)
     obs_n, act_n = model.normalize(obs_seq[:, :-1], act_seq)
-    hp = model.policy_dec(model.policy_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_pi, "policy"))[0]
-    hw = model.world_dec(model.world_dec.embed(obs_n, act_n), offset=model.latent_offset(planner.z_w, "world"))[0]
+    z_pi, z_w = splt.all_latent_codes(3).repeat_interleave(4, 0), splt.all_latent_codes(2).repeat(8, 1)  # r = i * W + j
+    hp = model.policy_dec(model.policy_dec.embed(obs_n, act_n), offset=model.latent_offset(z_pi, "policy"))[0]
+    hw = model.world_dec(model.world_dec.embed(obs_n, act_n), offset=model.latent_offset(z_w, "world"))[0]
     act_pred = model.action_head(hp[:, 0::2])[:, 3:] * model.act_std + model.act_mean
     torch.testing.assert_close(act_pred, actions, atol=1e-5, rtol=1e-5)
     diff = model.world_out(hw[:, 1::2])[0][:, 3:] * model.diff_std + model.diff_mean

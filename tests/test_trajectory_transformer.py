@@ -121,9 +121,7 @@ def test_cached_decoding_equals_recomputation(goal_dim):
     with torch.no_grad():
         full = model(bins, 0, goal=goal)
         cache = tt.Cache(model, 3, goal_dim + 23)
-        if goal_dim:
-            model.encode_goal(goal, cache)
-        pieces = [model(bins[:, :6], 0, cache)]
+        pieces = [model(bins[:, :6], 0, cache, goal)]  # the goal goes in with the first call
         for t in range(6, 23):
             pieces.append(model(bins[:, t:t + 1], t, cache))
     torch.testing.assert_close(torch.cat(pieces, 1), full, atol=1e-5, rtol=1e-5)

@@ -12,6 +12,7 @@ import torch
 
 import envs
 import transdreamer as td
+from benchmarks.transdreamer_speed import imagine_recomputed
 from benchmarks.transdreamer_vs_dreamer import open_loop_prediction
 
 TINY = dict(deter=32, n_layer=2, n_head=2, hidden=32, stoch=4, classes=4, cnn_depth=4, batch_size=4, seq_len=10,
@@ -160,9 +161,9 @@ def test_cached_imagination_equals_recomputation(env_id):
         _, _, states = agent.world_model_loss(batch)
         start = agent.start_states(states, batch, np.random.default_rng(1))
         torch.manual_seed(2)
-        cached = agent.imagine(start, cache=True)
+        cached = agent.imagine(start)
         torch.manual_seed(2)
-        full = agent.imagine(start, cache=False)
+        full = imagine_recomputed(agent, start)
     assert cached[0].shape == (agent.args.horizon + 1, agent.args.imag_starts, agent.wm.feat_dim)
     for a, b in zip(cached, full):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
@@ -193,9 +194,9 @@ def test_update_imagines_from_a_context_recomputed_with_the_updated_weights():
             torch.testing.assert_close(k[start["b"]], k2, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(v[start["b"]], v2, atol=1e-5, rtol=1e-5)
         torch.manual_seed(2)
-        cached = agent.imagine(start, cache=True)
+        cached = agent.imagine(start)
         torch.manual_seed(2)
-        full = agent.imagine(start, cache=False)
+        full = imagine_recomputed(agent, start)
     for a, b in zip(cached, full):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
@@ -563,10 +564,10 @@ def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
 def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
     calls, act = [], td.TransDreamer.act
 
-    def recording(self, obs, history, explore):
+    def recording(self, obs, history, explore, action=None):
         if explore:
             calls.append(history[0].shape[1])
-        return act(self, obs, history, explore)
+        return act(self, obs, history, explore, action)
 
     monkeypatch.setattr(td.TransDreamer, "act", recording)
     out = td.main(_tiny_main_args(tmp_path))
@@ -860,12 +861,18 @@ def test_imagination_samples_the_prior_and_does_not_take_its_mode():
     torch.testing.assert_close(z.mean((0, 1)), probs, atol=0.03, rtol=0)  # 6,400 draws: std 0.006
 
 
-def test_an_executed_action_replaces_the_action_part_of_the_last_token():
+def test_an_executed_action_replaces_the_chosen_one_in_the_last_token():
     agent, batch = _agent_and_batch()
-    _, state = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True)
-    executed = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
-    tokens, cache = agent.with_action(state, executed)
+    torch.manual_seed(3)
+    chosen, free = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True)
+    executed = np.roll(chosen[0].numpy(), 1)  # a random prefill action, not the one the actor chose
+    torch.manual_seed(3)
+    action, given = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True, action=executed)
     z_dim = agent.wm.tssm.z_dim
-    torch.testing.assert_close(tokens[:, -1, :z_dim], state[0][:, -1, :z_dim])  # z_t kept
-    torch.testing.assert_close(tokens[:, -1, z_dim:], executed)
-    assert cache is state[1] and not torch.equal(state[0], tokens)  # the state given is not changed
+    torch.testing.assert_close(given[0][:, -1, :z_dim], free[0][:, -1, :z_dim])  # the same z_t, the same draws
+    torch.testing.assert_close(given[0][:, -1, z_dim:], torch.as_tensor(executed)[None])
+    torch.testing.assert_close(action, torch.as_tensor(executed)[None])
+    after_given = torch.rand(3)
+    torch.manual_seed(3)
+    agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True)
+    torch.testing.assert_close(after_given, torch.rand(3))  # the random stream does not depend on the prefill
