@@ -43,37 +43,36 @@ def fill_replay(module, args, steps=2000):
 
 
 def imagine_recomputed(agent, start):
-    """TransDreamer.imagine the reference's way: every step runs the start's real history and all its imagined
-    tokens through the transformer again, under one mask (its episode's history, the imagined tokens causally).
-    The same random draws in the same order as the cached `imagine`, so both give the same states."""
-    tssm, H = agent.wm.tssm, agent.args.horizon
-    K, C = start["z_hist"].shape[:2]
-    dev = start["z"].device
-    episode = start["is_first"].cumsum(1)  # (K, C + 1)
-    same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
-    key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # its real history
+    """TransDreamer.imagine the reference's way, written apart from it: every step runs the start's real history
+    and all its imagined tokens through the transformer again, under one mask (its own episode's history before
+    t, the imagined tokens causally). The same random draws in the same order as `imagine`: the same states."""
+    tssm, K, C = agent.wm.tssm, len(start["t"]), start["z_hist"].shape[1]
+    dev, rows = start["z"].device, torch.arange(len(start["t"]), device=start["z"].device)
+    # row t of the window's episode mask: the history s < t of the start's own episode
+    own = transdreamer.episode_mask(start["is_first"])[rows, 0, start["t"], :C]
+    own = own & (torch.arange(C, device=dev) < start["t"][:, None])  # (K, C)
     context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d): [z_s, a_s]
-    ctx_pos, ctx_mask = torch.arange(C, device=dev).expand(K, -1), transdreamer.episode_mask(start["is_first"][:, :C])
-    h, z, tokens = start["h"], start["z"], []
-    feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
-    for i in range(H):
-        dist = agent.actor.dist(feats[-1].detach())
-        action = dist.sample() if agent.discrete else dist.rsample()
-        logp = dist.log_prob(action)
-        tokens.append(tssm.token(torch.cat([z, action], -1))[:, None])  # (K, 1, d) at t + i
-        new_pos = start["t"][:, None] + torch.arange(i + 1, device=dev)
-        causal = torch.ones(i + 1, i + 1, dtype=torch.bool, device=dev).tril()
-        new_rows = torch.cat([key_ok[:, None, None].expand(K, 1, i + 1, C), causal.expand(K, 1, -1, -1)], 3)
-        top = torch.cat([ctx_mask, torch.zeros(K, 1, C, i + 1, dtype=torch.bool, device=dev)], 3)
-        out, _ = tssm.transformer(torch.cat([context] + tokens, 1), torch.cat([ctx_pos, new_pos], 1),
-                                  torch.cat([top, new_rows], 2))
-        h = out[:, -1]
-        z = tssm.sample(tssm.prior_net(h))
-        feats.append(torch.cat([h, z], -1))
-        actions.append(action)
-        logps.append(logp)
-        ents.append(dist.entropy() if agent.discrete else -logp)
-    return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+    context_mask = transdreamer.episode_mask(start["is_first"][:, :C])  # (K, 1, C, C)
+    latent, imagined = start["z"], []
+    out = {"feat": [torch.cat([start["h"], start["z"]], -1)], "action": [], "logp": [], "entropy": []}
+    for i in range(agent.args.horizon):
+        policy = agent.actor.dist(out["feat"][-1].detach())
+        chosen = policy.sample() if agent.discrete else policy.rsample()
+        out["action"].append(chosen)
+        out["logp"].append(policy.log_prob(chosen))
+        out["entropy"].append(policy.entropy() if agent.discrete else -out["logp"][-1])
+        imagined.append(tssm.token(torch.cat([latent, chosen], -1))[:, None])  # at position t + i
+        n = i + 1  # imagined tokens so far
+        imagined_rows = torch.cat([own[:, None, None].expand(K, 1, n, C),
+                             torch.ones(n, n, dtype=torch.bool, device=dev).tril().expand(K, 1, n, n)], 3)
+        context_rows = torch.cat([context_mask, torch.zeros(K, 1, C, n, dtype=torch.bool, device=dev)], 3)
+        imagined_at = start["t"][:, None] + torch.arange(n, device=dev)  # (K, n): t .. t + i
+        positions = torch.cat([torch.arange(C, device=dev).expand(K, C), imagined_at], 1)
+        hidden, _ = tssm.transformer(torch.cat([context] + imagined, 1), positions,
+                                     torch.cat([context_rows, imagined_rows], 2))
+        latent = tssm.sample(tssm.prior_net(hidden[:, -1]))
+        out["feat"].append(torch.cat([hidden[:, -1], latent], -1))
+    return tuple(torch.stack(out[k]) for k in ("feat", "action", "logp", "entropy"))
 
 
 def timed(fn, repeats):

@@ -5,6 +5,7 @@ import ast
 import csv
 import inspect
 import os
+import shutil
 import subprocess
 import sys
 
@@ -101,6 +102,20 @@ def test_no_line_of_the_answer_survives_anywhere_in_the_student_copy(tmp_path, n
     if name == "dreamer":  # the twin in the other world-model script is blanked too
         assert {"transdreamer.py lambda_return", "transdreamer.py kl_loss",
                 "transdreamer.py TransDreamer.behaviour_loss"} <= set(report["blanked"])
+
+
+@pytest.mark.parametrize("name", sorted(ma.ASSIGNMENTS))
+def test_the_reference_answers_pass_the_grading_tests_of_a_student_copy(tmp_path, name):
+    # the copy also blanks every other function that holds a line of the answer (a twin in the other script, a
+    # benchmark's independent version): the grading tests must not need one of those
+    script, functions, test_file, expr = ma.ASSIGNMENTS[name]
+    report = ma.make_assignment(str(tmp_path), script, functions)
+    if not report["blanked"]:  # nothing else blanked: with the answers back the copy is the repository itself
+        return
+    shutil.copy(os.path.join(ROOT, script), tmp_path / script)  # a student who wrote the reference's answers
+    done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file, "-k", expr],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:]
 
 
 def test_grading_marks_each_submission_by_function_and_survives_broken_ones(tmp_path):
