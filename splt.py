@@ -726,12 +726,10 @@ def check_fit(data, env_id):
             f"{obs} is not a vector Box; flatten it (gymnasium.wrappers.FlattenObservation)")
     require(rows == obs.shape, f"--dataset: observations of shape {rows} do not fit {name}, whose "
             f"observations have shape {obs.shape}")
-    if isinstance(act, gym.spaces.Discrete):  # one integer per row, each a value of the space
-        values = set(actions[:, 0].tolist())
-        ok = actions.shape[1] == 1 and actions.dtype.kind in "iu" and all(map(act.contains, values))
-    else:  # floats inside the bounds, give or take a tenth of the range (the data's noise)
-        box = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape and actions.dtype.kind == "f"
-        ok = box and bool(np.all(np.abs(actions - (act.high + act.low) / 2) <= 0.6 * (act.high - act.low)))
+    # a Box (validate refuses the rest): floats inside the bounds, give or take a tenth of the range
+    ok = isinstance(act, gym.spaces.Box) and actions.shape[1:] == act.shape
+    ok = ok and actions.dtype.kind == "f" and bool(np.all(np.abs(2 * actions - act.high - act.low)
+                                                          <= 1.2 * (act.high - act.low)))
     require(ok, f"--dataset: actions of shape {actions.shape[1:]} ({actions.dtype}, "
             f"{actions.min():.3g} to {actions.max():.3g}) do not fit {name}'s action space {act}")
 

@@ -417,9 +417,9 @@ class TransDreamer(nn.Module):
 
         Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s+1]).
         Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. The new token
-        reads the windows' keys and values (from `start`, masked to its own window's history) and
-        those of its earlier imagined tokens: the states of recomputing the whole sequence every
-        step (the reference's way) if `start` holds the current weights' keys, as update() makes.
+        reads its window's history (keys and values from `start`, shared by the window's starts)
+        and its own earlier tokens: the states of recomputing the whole sequence every step (the
+        reference's way), given keys of the current weights (update() recomputes them).
         Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
         tssm, H = self.wm.tssm, self.args.horizon
         (B, nh, C, hs), K, dev = start["kv"][0][0].shape, len(start["t"]), start["z"].device

@@ -455,6 +455,11 @@ def test_actions_that_do_not_fit_are_refused_naming_both_spaces(tmp_path):
     ints = dict(data, observations=np.zeros((300, 4), np.float32), actions=np.zeros(300, np.int64))
     with pytest.raises(ValueError, match="do not fit --env-id InvertedPendulum-v5's action space"):
         splt.check_fit(ints, "InvertedPendulum-v5")  # CartPole's integer actions on a Box env
+    # Pendulum's Box(-2, 2): the middle 0, a range of 4, so actions up to 0.6 * 4 = 2.4 from the middle fit
+    splt.check_fit(data, "Pendulum-v1")
+    splt.check_fit(dict(data, actions=np.full_like(data["actions"], -2.39)), "Pendulum-v1")
+    with pytest.raises(ValueError, match="do not fit --env-id Pendulum-v1's action space"):
+        splt.check_fit(dict(data, actions=np.full_like(data["actions"], 2.41)), "Pendulum-v1")
 
 
 def test_a_dataset_without_next_observations_is_refused_in_one_line(tmp_path, capsys):
