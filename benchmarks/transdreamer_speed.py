@@ -47,9 +47,9 @@ def imagine_recomputed(agent, start):
     and all its imagined tokens through the transformer again, under one mask (its own episode's history before
     t, the imagined tokens causally). The same random draws in the same order as `imagine`: the same states."""
     tssm, K, C = agent.wm.tssm, len(start["t"]), start["z_hist"].shape[1]
-    dev, rows = start["z"].device, torch.arange(len(start["t"]), device=start["z"].device)
+    dev = start["z"].device
     # row t of the window's episode mask: the history s < t of the start's own episode
-    own = transdreamer.episode_mask(start["is_first"])[rows, 0, start["t"], :C]
+    own = transdreamer.episode_mask(start["is_first"])[torch.arange(K, device=dev), 0, start["t"], :C]
     own = own & (torch.arange(C, device=dev) < start["t"][:, None])  # (K, C)
     context = tssm.token(torch.cat([start["z_hist"], start["a_hist"]], -1))  # (K, C, d): [z_s, a_s]
     context_mask = transdreamer.episode_mask(start["is_first"][:, :C])  # (K, 1, C, C)
@@ -64,7 +64,7 @@ def imagine_recomputed(agent, start):
         imagined.append(tssm.token(torch.cat([latent, chosen], -1))[:, None])  # at position t + i
         n = i + 1  # imagined tokens so far
         imagined_rows = torch.cat([own[:, None, None].expand(K, 1, n, C),
-                             torch.ones(n, n, dtype=torch.bool, device=dev).tril().expand(K, 1, n, n)], 3)
+                                   torch.ones(n, n, dtype=torch.bool, device=dev).tril().expand(K, 1, n, n)], 3)
         context_rows = torch.cat([context_mask, torch.zeros(K, 1, C, n, dtype=torch.bool, device=dev)], 3)
         imagined_at = start["t"][:, None] + torch.arange(n, device=dev)  # (K, n): t .. t + i
         positions = torch.cat([torch.arange(C, device=dev).expand(K, C), imagined_at], 1)
