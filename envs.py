@@ -384,7 +384,7 @@ def four_rooms_dataset(num_steps=100_000, seed=0):
 
 # -------------------- Offline datasets (D4RL format) ----------------------------------------------
 DATASET_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-FLAT_KEYS = ("rewards", "terminals", "timeouts")  # one number per row
+FLAT_KEYS = ("rewards", "terminals", "timeouts")  # one number per row; [1:]: the end flags (bool)
 
 
 def collect_dataset(env, policy, num_steps, seed=0):
@@ -423,7 +423,7 @@ def _validated(data, where):
         _require(v.ndim > 0 and len(v) == len(data["observations"]),
                  f"{where}: {k!r} has {v.shape[:1] or 'no'} rows, observations have {len(data['observations'])}")
         _require(v.dtype.kind != "f" or np.all(np.isfinite(v)), f"{where}: {k!r} holds non-finite values")
-        out[k] = v.astype(bool) if k in ("terminals", "timeouts") else v.astype(np.float32) if v.dtype.kind == "f" else v
+        out[k] = v.astype(bool) if k in FLAT_KEYS[1:] else v.astype(np.float32) if v.dtype.kind == "f" else v
     return out
 
 
@@ -479,8 +479,8 @@ def load_minari(dataset_id):
 def make_env(env_id, seed=None, **kwargs):
     """A project env or any registered Gymnasium env; with a seed, reset and its action space seeded."""
     module, _, name = env_id.rpartition(":")  # Gymnasium's "module:id": importing the module registers the id
-    _require(not module or importlib.util.find_spec(module.split(".")[0]), f"environment id {env_id!r}: no module {module!r} found")
     if module:
+        _require(importlib.util.find_spec(module.partition(".")[0]), f"env id {env_id!r}: no module {module!r} found")
         importlib.import_module(module)
     _require(name in gym.registry, f"unknown environment id {env_id!r}: use one of {', '.join(PROJECT_ENV_IDS)} "
              f"or a registered Gymnasium id such as InvertedPendulum-v5, Hopper-v5, Pendulum-v1")

@@ -258,12 +258,9 @@ class Discretizer:
         k = 0 if extra is None else extra.shape[1]
         columns = [np.concatenate([data[:, d], extra[:, d]]) if d < k else data[:, d]
                    for d in range(data.shape[1])]
-        if strategy == "quantile":  # n_bins + 1 edges at the data's quantiles (min and max too)
-            edges = np.stack([np.quantile(c, np.linspace(0, 1, n_bins + 1)) for c in columns])
-        elif strategy == "uniform":
-            edges = np.stack([np.linspace(c.min(), c.max(), n_bins + 1) for c in columns])
-        else:
-            raise ValueError(f"strategy must be 'quantile' or 'uniform', got {strategy!r}")
+        edges_of = {"quantile": lambda c: np.quantile(c, np.linspace(0, 1, n_bins + 1)),  # min, max
+                    "uniform": lambda c: np.linspace(c.min(), c.max(), n_bins + 1)}[strategy]
+        edges = np.stack([edges_of(c) for c in columns])  # n_bins + 1 edges per dimension
         for d in integer:  # bin k holds the value min + k: a rare action never shares a bin
             edges[d] = columns[d].min() - 0.5 + np.arange(n_bins + 1)
         self.edges, self.n_bins = edges, n_bins  # (dims, n_bins + 1)
@@ -426,8 +423,7 @@ class Planner:
         bins = np.stack([np.concatenate(list(c) + [s]) for c, s in zip(contexts, states)])
         x = torch.as_tensor(bins, device=self.device)
         if goals is not None:  # goal reaching: the goal's tokens go first
-            goals = torch.as_tensor(self.disc.encode(goals, dims=range(goals.shape[1])))
-            goals = goals.to(x.device)
+            goals = torch.as_tensor(self.disc.encode(goals, range(goals.shape[1])), device=x.device)
         cache = Cache(self.model, len(x), x.shape[1] + (0 if goals is None else goals.shape[1]))
         return self.model(x, 0, cache, goals)[:, -1], cache
 
@@ -836,14 +832,12 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool:  # --flag / --no-flag, default added
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
-                                help=help_, action=argparse.BooleanOptionalAction)
-            continue
-        help_ += "" if field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
-                            default=field.default, help=help_, choices=CHOICES.get(field.name),
-                            metavar=field.type.__name__.upper())
+        boolean = field.type is bool  # --x / --no-x
+        kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
+            type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
+        help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                            **kind)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -861,14 +861,12 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for field in dataclasses.fields(Args):
         help_ = field.metadata["help"].replace("%", "%%")  # argparse formats help with %
-        if field.type is bool:  # --flag / --no-flag, default added
-            parser.add_argument(flag(field.name), dest=field.name, default=field.default,
-                                help=help_, action=argparse.BooleanOptionalAction)
-            continue
-        help_ += "" if field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, type=field.type,
-                            default=field.default, help=help_, choices=CHOICES.get(field.name),
-                            metavar=field.type.__name__.upper())
+        boolean = field.type is bool  # --x / --no-x
+        kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
+            type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
+        help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
+        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
+                            **kind)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)
