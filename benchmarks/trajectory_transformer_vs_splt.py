@@ -2,6 +2,7 @@
 
     python benchmarks/trajectory_transformer_vs_splt.py run {trajectory_transformer,splt} --seed K [flags]
     python benchmarks/trajectory_transformer_vs_splt.py table
+    python benchmarks/trajectory_transformer_vs_splt.py health {trajectory_transformer,splt}
 
 Both train on car_following_dataset(100_000, seed K) with the same transformer size (2 layers, 64-d, 4 heads:
 splt.py's defaults), windows of 10 transitions (context 5 + horizon 5) and the same number of windows (15,000
@@ -11,13 +12,17 @@ expansion 2; SPLT's one model is evaluated with each aggregation over world code
 mean). `run` replaces that method's rows for the seed in docs/trajectory_transformer/car_following.csv (columns
 policy, seed, mean_return, crash_rate, updates, batch_size), with the seed's dataset episodes and the best IDM
 driver beside them; extra flags go to the algorithm's script (e.g. --threads 1). `table` prints mean +- std over
-seeds for every policy and draws them, each seed a dot, into docs/trajectory_transformer/car_following.png. Both
-read and write runs/docs/trajectory_transformer/ unless given --update-docs (then the committed copies in docs/).
+seeds for every policy and draws them, each seed a dot, into docs/trajectory_transformer/car_following.png. `run`
+also copies the run's metrics.csv to docs/{method}/car_following_seedK_training.csv; `health` prints each logged
+loss's lowest and highest value over those seeds at 1k, 5k and 15k updates (the pages' Healthy run). All read and
+write runs/docs/ unless given --update-docs (then the committed copies in docs/).
 """
 
 import copy
 import csv
+import glob
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -60,6 +65,9 @@ def run(method, extra):
     args = module.parse_args(SHARED + OWN[method] + extra)
     args.run_dir = args.run_dir or f"runs/bench_{method}_vs_seed{args.seed}"
     out = module.main(args)
+    training = os.path.join(os.path.dirname(CSV), "..", method, f"car_following_seed{args.seed}_training.csv")
+    os.makedirs(os.path.dirname(training), exist_ok=True)
+    shutil.copy(os.path.join(out["run_dir"], "metrics.csv"), training)
     new = []
     if method == "trajectory_transformer":
         new.append(("trajectory_transformer", out["eval_return"], 1 - out["eval_success"]))
@@ -104,6 +112,30 @@ def table():
     figure(rows, sorted({r["policy"] for r in rows}, key=lambda n: order.index(n) if n in order else 99))
 
 
+HEALTH = {"trajectory_transformer": ["loss"],
+          "splt": ["loss", "action", "state", "reward", "value", "kl_world", "kl_policy"]}
+
+
+def health(method, steps=(1000, 5000, 15000)):
+    """What a working default run logs: each metric's lowest and highest value over the saved seeds at `steps`."""
+    paths = sorted(glob.glob(os.path.join(os.path.dirname(CSV), "..", method, "car_following_seed*_training.csv")))
+    if method not in HEALTH or not paths:
+        sys.exit(f"no training logs of {method!r} beside {CSV}: run it first")
+    rows = {}
+    for path in paths:
+        for r in csv.DictReader(open(path)):
+            rows.setdefault(int(r["step"]), []).append(r)
+    seeds = [p.rsplit("seed", 1)[1].split("_")[0] for p in paths]
+    print(f"{method}, car_following, seeds {', '.join(seeds)}: lowest - highest over seeds\n")
+    print("| metric | " + " | ".join(f"{s // 1000}k updates" for s in steps) + " |\n|" + " --- |" * (len(steps) + 1))
+    for key in HEALTH[method]:
+        cells = []
+        for s in steps:
+            values = [float(r[key]) for r in rows.get(s, []) if r.get(key, "") != ""]
+            cells.append(f"{min(values):.3g} - {max(values):.3g}" if values else "-")
+        print(f"| `{key}` | " + " | ".join(cells) + " |")
+
+
 def figure(rows, names):
     """Mean return and crash rate per policy as bars, each seed a dot."""
     import matplotlib
@@ -140,5 +172,7 @@ if __name__ == "__main__":
         run(sys.argv[2], sys.argv[3:])
     elif sys.argv[1:] == ["table"]:
         table()
+    elif len(sys.argv) == 3 and sys.argv[1] == "health":
+        health(sys.argv[2])
     else:
         sys.exit(__doc__)

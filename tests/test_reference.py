@@ -11,7 +11,7 @@ import tokenize
 import pytest
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-LIMITS = {"dreamer.py": 820, "transdreamer.py": 881, "trajectory_transformer.py": 856, "splt.py": 786}  # no longer
+LIMITS = {"dreamer.py": 801, "transdreamer.py": 879, "trajectory_transformer.py": 850, "splt.py": 784}  # no longer
 PAGES = ["docs/dreamer.md", "docs/transdreamer.md", "docs/trajectory_transformer.md", "docs/splt.md"]
 # what `diff dreamer.py transdreamer.py` must not show: the agent around the world model is one text
 SHARED = ["mlp", "Encoder", "Decoder", "Actor", "straight_through_sample", "lambda_return", "frozen", "Replay",
@@ -138,3 +138,41 @@ def test_benchmarks_hold_only_what_pages_cite_and_research_lists_its_studies():
         assert page.endswith("README.md") or os.path.basename(page) in index
     for script in glob.glob("research/*.py", root_dir=ROOT):
         assert os.path.basename(script) in index, script
+
+
+@pytest.mark.parametrize("page", ["docs/dreamer.md", "docs/trajectory_transformer.md", "docs/splt.md"])
+def test_the_reading_order_a_page_promises_is_the_scripts(page):
+    paragraph = _read(page).split("The file reads top to bottom:", 1)[1].split("\n\n", 1)[0]
+    lines = _read(os.path.basename(page)[:-3] + ".py").splitlines()
+    defined = {m.group(1): i for i, line in enumerate(lines) if (m := re.match(r"(?:def|class) (\w+)", line))}
+    named = re.findall(r"`(\w+)`", paragraph)
+    assert len(named) >= 6 and all(name in defined for name in named), named
+    assert [defined[name] for name in named] == sorted(defined[name] for name in named), named
+
+
+@pytest.mark.parametrize("page", PAGES)
+def test_an_algorithm_page_has_the_sections_of_every_page_in_order(page):
+    sections = re.findall(r"^## (.+)$", _read(page), re.M)
+    wanted = ["Overview", "Usage", "Paper to code", "Implementation details",
+              "Deviations from the paper and the reference code", "Logged metrics", "Healthy run", "Results", "Speed"]
+    assert [s for s in sections if s in wanted] == wanted, sections
+
+
+def test_the_front_pages_results_are_the_pages_results():
+    rows = re.findall(r"^\| \[`(\w+)\.py`\].*$", _read("README.md"), re.M)
+    assert len(rows) == 4
+    for line in _read("README.md").splitlines():
+        if not (match := re.match(r"\| \[`(\w+)\.py`\]", line)):
+            continue
+        script = match.group(1)
+        results = _read(f"docs/{script}.md").split("\n## Results", 1)[1].split("\n## Speed", 1)[0]
+        measured = [float(x) for x in re.findall(r"-?\d+\.\d+", results)]
+        for number in re.findall(r"(?<![\w.])-?\d+\.\d+", line.split(" | ")[3]):  # the headline result's cell
+            places = len(number.split(".")[1])
+            assert any(round(y, places) == float(number) for y in measured), f"README, {script}.py: {number}"
+
+
+def test_envs_stays_small_and_holds_no_learning_code():
+    src = _read("envs.py")
+    assert len(src.splitlines()) < 500 and max(len(line) for line in src.splitlines()) <= 120
+    assert not re.search(r"^\s*(import|from) torch", src, re.M)
