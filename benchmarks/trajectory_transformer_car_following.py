@@ -5,7 +5,8 @@
 Trains on car_following_dataset(100_000) (IDM drivers with headway ~ U(0, 7), some of which crash), then plans
 on the evaluation protocol (100 episodes, episode i seeded with i, the lead stops iff i is even). Prints the
 planner's mean return and crash rate beside the dataset's own episodes and the best IDM driver (headway 0.4),
-and the planning time per environment step.
+and the planning time per environment step. With --termination-penalty it also prints how many tokens the
+penalty changes and what the lowest reward bin decodes to, with and without it.
 """
 
 import os
@@ -35,6 +36,16 @@ def main():
           f"{1 - out['eval_success']:.2f} |")
     print(f"planning: {out['eval_seconds'] / out['eval_steps'] * 1000:.0f} ms per environment step "
           f"({out['eval_seconds']:.0f} s for {out['eval_steps']} steps in {out['eval_episodes']} episodes)")
+    if args.termination_penalty:  # the same bins fitted with and without the penalty
+        fits = []
+        for penalty in (0.0, args.termination_penalty):
+            x = np.concatenate(tt.episode_transitions(data, args.gamma, penalty)[0])
+            disc = tt.Discretizer(x, args.n_bins, args.strategy)
+            fits.append((disc.encode(x), disc.centers[-2][0]))
+        (bins0, low0), (bins1, low1) = fits
+        print(f"--termination-penalty {args.termination_penalty}: {(bins0 != bins1).sum()} of {bins0.size} tokens "
+              f"change (per dimension {(bins0 != bins1).sum(0).tolist()}); the lowest reward bin decodes to "
+              f"{low1:.1f} (without: {low0:.1f})")
 
 
 if __name__ == "__main__":

@@ -117,10 +117,13 @@ HEALTH = {"trajectory_transformer": ["loss"],
 
 
 def health(method, steps=(1000, 5000, 15000)):
-    """What a working default run logs: each metric's lowest and highest value over the saved seeds at `steps`."""
+    """What a working default run logs: each metric's lowest and highest value over the saved seeds at `steps`,
+    then the numbers its first loss is read against (from each seed's dataset)."""
+    if method not in HEALTH:
+        sys.exit(f"health: trajectory_transformer or splt, got {method!r}")
     paths = sorted(glob.glob(os.path.join(os.path.dirname(CSV), "..", method, "car_following_seed*_training.csv")))
-    if method not in HEALTH or not paths:
-        sys.exit(f"no training logs of {method!r} beside {CSV}: run it first")
+    if not paths:
+        sys.exit(f"no training logs of {method} beside {CSV}: run it first")
     rows = {}
     for path in paths:
         for r in csv.DictReader(open(path)):
@@ -134,6 +137,23 @@ def health(method, steps=(1000, 5000, 15000)):
             values = [float(r[key]) for r in rows.get(s, []) if r.get(key, "") != ""]
             cells.append(f"{min(values):.3g} - {max(values):.3g}" if values else "-")
         print(f"| `{key}` | " + " | ".join(cells) + " |")
+    for seed in seeds:
+        data = envs.car_following_dataset(100_000, int(seed))
+        if method == "splt":  # the crash rows' share of the (z-scored) reward's variance
+            r = data["rewards"].astype(np.float64)
+            crash = r < -50
+            share = ((r[crash] - r.mean()) ** 2).sum() / ((r - r.mean()) ** 2).sum()
+            print(f"seed {seed}: {crash.sum()} crash rows of {len(r)} hold {share:.0%} of the reward's variance")
+            continue
+        import trajectory_transformer as tt
+
+        x = np.concatenate(tt.episode_transitions(data, 0.99, 0.0)[0])
+        bins = tt.Discretizer(x, 100).encode(x)
+        p = [np.bincount(bins[:, d], minlength=100) / len(bins) for d in range(bins.shape[1])]
+        entropy = np.array([-(q[q > 0] * np.log(q[q > 0])).sum() for q in p])  # each dimension's own, nats
+        w = tt.token_weights(x.shape[1] - 3, 1, 5.0)
+        print(f"seed {seed}: a uniform guess scores {w.mean() * np.log(100):.2f}, a context-free model (each "
+              f"dimension's own distribution) {(w * entropy).sum() / len(w):.2f}")
 
 
 def figure(rows, names):

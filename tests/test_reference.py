@@ -159,12 +159,10 @@ def test_an_algorithm_page_has_the_sections_of_every_page_in_order(page):
 
 
 def test_the_front_pages_results_are_the_pages_results():
-    rows = re.findall(r"^\| \[`(\w+)\.py`\].*$", _read("README.md"), re.M)
+    rows = [line for line in _read("README.md").splitlines() if re.match(r"\| \[`\w+\.py`\]", line)]
     assert len(rows) == 4
-    for line in _read("README.md").splitlines():
-        if not (match := re.match(r"\| \[`(\w+)\.py`\]", line)):
-            continue
-        script = match.group(1)
+    for line in rows:
+        script = re.match(r"\| \[`(\w+)\.py`\]", line).group(1)
         results = _read(f"docs/{script}.md").split("\n## Results", 1)[1].split("\n## Speed", 1)[0]
         measured = [float(x) for x in re.findall(r"-?\d+\.\d+", results)]
         for number in re.findall(r"(?<![\w.])-?\d+\.\d+", line.split(" | ")[3]):  # the headline result's cell
