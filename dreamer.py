@@ -664,8 +664,7 @@ def main(args):
         # learn: the first update also runs the `pretrain` updates on the prefill data
         if replay.size >= args.prefill and step % args.train_every == 0:
             for _ in range(args.pretrain if agent.updates == 0 else 1):
-                batch = replay.sample(args.batch_size, args.seq_len, rng, device,
-                                      args.reward_windows)
+                batch = replay.sample(args.batch_size, args.seq_len, rng, device, args.reward_windows)
                 metrics = agent.update(batch)
         wall = wall0 + time.time() - start
         # evaluate with the mode action, on the eval env and its own seeds
@@ -714,12 +713,13 @@ def flag(name):
 POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
             "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
             "log_every", "checkpoint_every"]
-NON_NEGATIVE = ["kl_free", "kl_scale", "actor_entropy"]
+NON_NEGATIVE = ["seed", "pretrain", "threads", "kl_free", "kl_scale", "actor_entropy"]
 CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric"),
            "latent": ("categorical", "gaussian")}
 
 
-RULES = [(POSITIVE, lambda v: v >= 1, "at least 1"),
+RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
+         (POSITIVE, lambda v: v >= 1, "at least 1"),
          (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),
          (("kl_balance", "gamma", "lambda_", "reward_windows"), lambda v: 0 <= v <= 1, "in [0, 1]"),
          (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
@@ -740,6 +740,8 @@ def validate(args):
     for name, allowed in CHOICES.items():
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
+    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
     require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
     require(":" in args.env_id or args.env_id in gym.registry, f"--env-id: unknown id "
             f"{args.env_id!r}; try HiddenOrderBalls-v0, InvertedPendulum-v5, Pendulum-v1 or module:id")
@@ -771,8 +773,7 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    require(not differ, f"--resume: {args.resume} was trained with other settings: "
-            f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 
 def parse_args(argv=None):
@@ -787,8 +788,7 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                            **kind)
+        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

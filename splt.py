@@ -293,8 +293,7 @@ def plan_score(rewards, gamma):
 
 def episode_length(env):
     """Steps before truncation: the project envs' own limit, else the registered time limit."""
-    u = env.unwrapped
-    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
+    limit = getattr(env.unwrapped, "max_steps", None) or getattr(env.unwrapped, "horizon", None)
     return limit or (env.spec.max_episode_steps if env.spec else None)
 
 
@@ -364,8 +363,7 @@ class Windows:
             r = ep["rewards"].astype(np.float32)
             self.episodes.append({"obs": obs, "act": act, "diff": nxt - obs, "reward": r,
                                   "value": returns_to_go(r, gamma)})
-        self.index = [(e, t) for e, ep in enumerate(self.episodes)
-                      for t in range(len(ep["reward"]))]
+        self.index = [(e, t) for e, ep in enumerate(self.episodes) for t in range(len(ep["reward"]))]
 
     def sample(self, batch_size, rng):
         """Tensors (B, K, .) of obs, act, diff, (B, K) of reward, value; and valid (B, K)."""
@@ -530,8 +528,7 @@ def evaluate(planner, env_id, episodes, batch=50, every=30.0):
 
 # ------------------------------------------------- main -------------------------------------------
 def save_checkpoint(path, model, opt, step, args, rng):
-    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
-            "python": random.getstate()}
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
     state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
              "args": dataclasses.asdict(args), "rng": rngs}
     torch.save(state, path + ".tmp")
@@ -662,6 +659,14 @@ def flag(name):
 
 
 CHOICES = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
+POSITIVE = ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
+            "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
+            "checkpoint_every"]
+NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "beta", "action_weight"]
+RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
+         (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
+         (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
+         (("dropout",), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
 
 
 def require(ok, message):
@@ -672,25 +677,22 @@ def require(ok, message):
 
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
-                 "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
-                 "checkpoint_every"]:
-        require(getattr(args, name) >= 1, f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    for names, ok, rule in RULES:
+        for name in names:
+            require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     bits = args.n_world + args.n_policy
     require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; "
             f"use at most 10 bits")
     require(args.context + args.horizon <= args.window, f"--context + --horizon ({args.context + args.horizon}) "
             f"must fit in --window ({args.window}) transitions, the length the decoders learn")
     require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
-    require(0 <= args.gamma <= 1 and 0 <= args.dropout < 1, "--gamma must be in [0, 1] and --dropout in [0, 1)")
-    require(min(args.warmup, args.weight_decay, args.beta, args.action_weight) >= 0 and args.lr > 0,
-            "--lr must be positive; --warmup, --weight-decay, --beta and --action-weight non-negative")
     for name, allowed in CHOICES.items():
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
+    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
-    require(not args.resume or os.path.isfile(args.resume),
-            f"--resume: no checkpoint at {args.resume!r}")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
@@ -755,8 +757,7 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    require(not differ, f"--resume: {args.resume} was trained with other settings: "
-            f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 
 def parse_args(argv=None):
@@ -770,8 +771,7 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                            **kind)
+        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

@@ -164,8 +164,7 @@ class GPT(nn.Module):
 
     def _run(self, x, pos, cache):
         """x (B, L, C) at positions pos (L,) (-1: a goal token, visible to every query)."""
-        D = self.D
-        visible = (pos < 0) | (pos % D != D - 1)  # as the reference: no value is a key
+        visible = (pos < 0) | (pos % self.D != self.D - 1)  # as the reference: no value is a key
         allowed = visible[None, :] & ((pos[None, :] <= pos[:, None]) | (pos[None, :] < 0))  # causal
         x = self.drop(x)
         for i, block in enumerate(self.blocks):
@@ -337,9 +336,8 @@ class Windows:
             bins[i, :len(piece)], mask[i, :len(piece)] = piece, 1.0
             if self.goals is not None:
                 goals.append(self.goals[e])
-        out = [torch.from_numpy(bins.reshape(batch_size, -1)),
-               torch.from_numpy(mask.reshape(batch_size, -1))]
-        return out + ([torch.from_numpy(np.stack(goals))] if self.goals is not None else [None])
+        out = [torch.from_numpy(x.reshape(batch_size, -1)) for x in (bins, mask)]
+        return out + [torch.from_numpy(np.stack(goals)) if self.goals is not None else None]
 
 
 # ------------------------------------------------- loss and planning ------------------------------
@@ -369,8 +367,7 @@ def plan_score(rewards, gamma):
 
 def episode_length(env):
     """Steps before truncation: the project envs' own limit, else the registered time limit."""
-    u = env.unwrapped
-    limit = getattr(u, "max_steps", None) or getattr(u, "horizon", None)
+    limit = getattr(env.unwrapped, "max_steps", None) or getattr(env.unwrapped, "horizon", None)
     return limit or (env.spec.max_episode_steps if env.spec else None)
 
 
@@ -593,8 +590,7 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.
 
 
 def save_checkpoint(path, model, opt, disc, step, args, rng):
-    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
-            "python": random.getstate()}
+    rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
     state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "args": dataclasses.asdict(args),
              "disc": {"edges": torch.from_numpy(disc.edges)}, "rng": rngs}
     torch.save(state, path + ".tmp")
@@ -717,6 +713,14 @@ def flag(name):
 
 CHOICES = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
            "decode": ("beam", "sample"), "device": ("auto", "cpu", "cuda")}
+POSITIVE = ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens", "batch_size",
+            "train_steps", "horizon", "context", "beam_width", "n_expand", "eval_episodes",
+            "log_every", "checkpoint_every"]
+NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "action_weight"]
+RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
+         (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
+         (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
+         (("cdf_act", "dropout"), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
 
 
 def require(ok, message):
@@ -727,22 +731,18 @@ def require(ok, message):
 
 def validate(args):
     """Raise ValueError naming the flag for any nonsensical value."""
-    for name in ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens",
-                 "batch_size", "train_steps", "horizon", "context", "beam_width", "n_expand",
-                 "eval_episodes", "log_every", "checkpoint_every"]:
-        require(getattr(args, name) >= 1, f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    for names, ok, rule in RULES:
+        for name in names:
+            require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     require(args.n_bins >= 2, f"--n-bins must be at least 2, got {args.n_bins}")
     require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
-    require(0 <= args.gamma <= 1 and 0 <= args.cdf_act < 1 and 0 <= args.dropout < 1,
-            "--gamma must be in [0, 1], --cdf-act and --dropout in [0, 1)")
-    require(args.lr > 0 and args.warmup >= 0 and args.weight_decay >= 0,
-            "--lr must be positive, --warmup and --weight-decay non-negative")
     for name, allowed in CHOICES.items():
         require(getattr(args, name) in allowed,
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
+    require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
+    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
-    require(not args.resume or os.path.isfile(args.resume),
-            f"--resume: no checkpoint at {args.resume!r}")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
@@ -763,18 +763,17 @@ def validate(args):
         require(sum(env_dims(env_id, goal_dims)) + 2 == D, f"--env-id {env_id}: its transitions are not the {D} "
                 f"tokens of {args.resume}'s model")
         return
+    values = 4 if args.dataset == "four_rooms" else 0  # integer actions, a bin each (FourRooms: 4)
     if from_file:
         try:  # the file's own problems, named by envs, then its fit to the env
             data = load_data(args)[0]
         except ValueError as e:
             raise ValueError(f"--dataset: {e}") from None
         values = np.ptp(data["actions"]) + 1 if data["actions"].dtype.kind in "iu" else 0
-        require(values <= args.n_bins, f"--n-bins {args.n_bins} is fewer than the dataset's {values} "
-                "action values (integer actions get a bin each)")
         if args.env_id:
             check_fit(data, args.env_id)
-    require(args.dataset != "four_rooms" or args.n_bins >= 4, "--n-bins must be at least 4 for "
-            "four_rooms' 4 actions (integer actions get a bin each)")
+    require(values <= args.n_bins, f"--n-bins must be at least {values}: the data's actions take "
+            f"{values} integer values, a bin each")
     D = 2 + (data["observations"].shape[1] + data["actions"][:1].size if from_file else  # s a r V
              sum(env_dims(BUILT_IN[args.dataset], goal_dims)))
     require((args.context + args.horizon) * D <= args.max_tokens, f"--context + --horizon = "
@@ -818,8 +817,7 @@ def check_resume(args):
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
-    require(not differ, f"--resume: {args.resume} was trained with other settings: "
-            f"{', '.join(differ)}")
+    require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
     if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
         raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "
                          f"{saved['context'] + saved['horizon']} transitions {args.resume} was trained on")
@@ -836,8 +834,7 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_,
-                            **kind)
+        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)

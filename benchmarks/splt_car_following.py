@@ -100,7 +100,10 @@ def main():
     if not timing.isdigit() or int(timing) < 1:
         sys.exit(f"--timing-steps: expected a positive whole number of env steps, got {timing!r}")
     if checkpoint:
-        model, args = splt.load_model(checkpoint)
+        try:
+            model, args = splt.load_model(checkpoint)
+        except Exception as e:  # missing, truncated, another script's: one line, not a traceback
+            sys.exit(f"--checkpoint: {checkpoint} is not a readable splt.py checkpoint ({type(e).__name__}: {e})")
         flags = [f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()
                  if k != "eval_only"]  # the checkpoint's settings as a command line (a training run's: no eval-only)
         args, out = splt.parse_args(flags + argv), None

@@ -22,8 +22,11 @@ import trajectory_transformer as tt  # noqa: E402
 
 
 def load_planner(path):
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    args = tt.Args(**state["args"])
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        args = tt.Args(**state["args"])
+    except Exception as e:  # missing, truncated, another script's: one line, not a traceback
+        sys.exit(f"{path}: not a readable trajectory_transformer.py checkpoint ({type(e).__name__}: {e})")
     disc = tt.Discretizer.from_state_dict(state["disc"])
     D = disc.centers.shape[0]  # tokens per transition
     length = args.context + args.horizon

@@ -92,15 +92,18 @@ def load_agent(algo, path):
 
     module = {"dreamer": dreamer, "transdreamer": transdreamer}[algo]
     cls = dreamer.Dreamer if algo == "dreamer" else transdreamer.TransDreamer
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    fields = {f.name for f in dataclasses.fields(module.Args)}  # older checkpoints may hold retired flags
-    saved = {k: v for k, v in state["args"].items() if k in fields}
-    args = module.Args(**{"view": "full", **saved})  # checkpoints without a view predate it: full grid
-    env = envs.make_env(args.env_id, **module.env_kwargs(args))
-    space = env.action_space
-    discrete = hasattr(space, "n")
-    agent = cls(env.observation_space.shape, space.n if discrete else space.shape[0], discrete, args)
-    agent.load_state_dict(state["agent"])
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        fields = {f.name for f in dataclasses.fields(module.Args)}  # older checkpoints may hold retired flags
+        saved = {k: v for k, v in state["args"].items() if k in fields}
+        args = module.Args(**{"view": "full", **saved})  # checkpoints without a view predate it: full grid
+        env = envs.make_env(args.env_id, **module.env_kwargs(args))
+        space = env.action_space
+        discrete = hasattr(space, "n")
+        agent = cls(env.observation_space.shape, space.n if discrete else space.shape[0], discrete, args)
+        agent.load_state_dict(state["agent"])
+    except Exception as e:  # truncated, another script's: one line, not a traceback
+        sys.exit(f"{path}: not a readable {algo}.py checkpoint ({type(e).__name__}: {e})")
     return module, agent.eval(), env, state
 
 
@@ -444,7 +447,7 @@ if __name__ == "__main__":
         print_references()
     elif len(sys.argv) == 4 and sys.argv[1] == "frames" and sys.argv[2].endswith(".pt"):
         frames(None, files=sys.argv[2:4])
-    elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames":
+    elif len(sys.argv) in (3, 4) and sys.argv[1] == "frames" and all(a.isdigit() for a in sys.argv[3:]):
         frames(sys.argv[2], int(sys.argv[3]) if len(sys.argv) == 4 else 0)
     else:
         sys.exit(__doc__)

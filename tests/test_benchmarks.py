@@ -36,7 +36,9 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
     for name in ("envs.py", "splt.py"):
         shutil.copy(os.path.join(ROOT, name), tmp_path)
     for argv, message in ((["--checkpoint"], "--checkpoint: expected a value"),
-                          (["--timing-steps", "0"], "--timing-steps: expected a positive whole number")):
+                          (["--timing-steps", "0"], "--timing-steps: expected a positive whole number"),
+                          (["--checkpoint", "checkpoints/README.md"], "is not a readable splt.py checkpoint"),
+                          (["--checkpoint", "checkpoints/dreamer_cartpole_seed0.pt"], "(KeyError: 'model')")):
         done = subprocess.run([sys.executable, "benchmarks/splt_car_following.py", "--skip-tt", *argv], cwd=tmp_path,
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr  # before training
@@ -48,3 +50,15 @@ def test_splt_figure_reads_a_pretrained_checkpoint(tmp_path):
     assert "cached" in done.stdout and "recompute" in done.stdout  # both planners timed
     assert {"car_following.png", "car_following.csv"} <= set(os.listdir(tmp_path / "runs" / "docs" / "splt"))
     assert not os.path.exists(tmp_path / "docs")  # without --update-docs nothing is written to docs/
+
+
+def test_figure_scripts_refuse_a_wrong_checkpoint_in_one_line():
+    for argv, message in ((["benchmarks/trajectory_transformer_figure.py", "checkpoints/splt_car_following_seed0.pt"],
+                           "not a readable trajectory_transformer.py checkpoint"),
+                          (["benchmarks/transdreamer_vs_dreamer.py", "frames", "checkpoints/README.md",
+                            "checkpoints/transdreamer_cartpole_seed0.pt"], "frames TASK [SEED]"),  # the usage
+                          (["benchmarks/transdreamer_vs_dreamer.py", "frames",
+                            "checkpoints/splt_car_following_seed0.pt", "checkpoints/transdreamer_cartpole_seed0.pt"],
+                           "not a readable dreamer.py checkpoint")):
+        done = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr, done.stderr[-500:]

@@ -346,11 +346,19 @@ def test_open_loop_prediction_shapes():
     assert real.shape == pred.shape == (len(plan) + 1, 3, 14, 14) and np.array_equal(real, np.stack(expected))
 
 
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is valid here")
+
+
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--total-steps", "-5"], "--total-steps"),
                                        (["--latent", "beta"], "--latent"), (["--gamma", "1.5"], "--gamma"),
                                        (["--kl-scale", "-1"], "--kl-scale"), (["--view", "side"], "--view"),
-                                       (["--reward-windows", "1.5"], "--reward-windows")])
+                                       (["--reward-windows", "1.5"], "--reward-windows"),
+                                       (["--seed", "-1"], "--seed"), (["--threads", "-1"], "--threads"),
+                                       (["--pretrain", "-1"], "--pretrain"), (["--model-lr", "inf"], "--model-lr"),
+                                       (["--kl-free", "nan"], "--kl-free"),
+                                       (["--run-dir", __file__], "--run-dir"),
+                                       pytest.param(["--device", "cuda"], "--device", marks=NO_GPU)])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         dreamer.parse_args(argv)

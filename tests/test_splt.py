@@ -265,12 +265,19 @@ def test_main_reads_a_d4rl_file_and_evaluates_without_it(tmp_path, capsys, monke
     assert args.dataset == path and np.isfinite(splt.main(args)["eval_return"])
 
 
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is valid here")
+
+
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
                                        (["--aggregate", "median"], "--aggregate"),
                                        (["--context", "8"], "--context"), (["--n-world", "6", "--n-policy", "6"],
                                                                            "--n-world"),
                                        (["--train-steps", "-5"], "--train-steps"),
-                                       (["--env-id", "Hopper-v5"], "--env-id")])
+                                       (["--env-id", "Hopper-v5"], "--env-id"), (["--seed", "-1"], "--seed"),
+                                       (["--threads", "-1"], "--threads"), (["--beta", "inf"], "--beta"),
+                                       (["--weight-decay", "nan"], "--weight-decay"),
+                                       (["--run-dir", __file__], "--run-dir"),
+                                       pytest.param(["--device", "cuda"], "--device", marks=NO_GPU)])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         splt.parse_args(argv)

@@ -338,11 +338,19 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     assert resumed["step"] == 60
 
 
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is valid here")
+
+
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--dataset", "nope"], "--dataset"),
                                        (["--strategy", "log"], "--strategy"),
                                        (["--decode", "greedy"], "--decode"), (["--task", "goal"], "--task"),
                                        (["--n-embd", "30", "--n-head", "4"], "--n-embd"),
-                                       (["--dataset", "four_rooms", "--env-id", "CarFollowing-v0"], "--env-id")])
+                                       (["--dataset", "four_rooms", "--env-id", "CarFollowing-v0"], "--env-id"),
+                                       (["--seed", "-1"], "--seed"), (["--threads", "-1"], "--threads"),
+                                       (["--action-weight", "-1"], "--action-weight"), (["--lr", "inf"], "--lr"),
+                                       (["--termination-penalty", "nan"], "--termination-penalty"),
+                                       (["--run-dir", __file__], "--run-dir"),
+                                       pytest.param(["--device", "cuda"], "--device", marks=NO_GPU)])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         tt.parse_args(argv)
@@ -689,6 +697,15 @@ def test_settings_the_data_rules_out_are_refused_in_one_line(argv, says, fits, c
         tt.parse_args(argv)
     assert says in capsys.readouterr().err.strip().splitlines()[-1]
     tt.parse_args(argv[:-1] + [fits])
+
+
+def test_a_file_of_more_integer_actions_than_bins_is_refused_in_one_line(tmp_path, capsys):
+    path = str(tmp_path / "walks.npz")  # random walks on FourRooms-v0: actions 0, 1, 2 and 3
+    envs.save_dataset(path, envs.collect_dataset(envs.FourRooms(), lambda obs, rng: int(rng.integers(4)), 300))
+    with pytest.raises(SystemExit):
+        tt.parse_args(["--dataset", path, "--env-id", "FourRooms-v0", "--n-bins", "3"])
+    assert "--n-bins must be at least 4: the data's actions take 4 integer values" in capsys.readouterr().err
+    assert tt.parse_args(["--dataset", path, "--env-id", "FourRooms-v0", "--n-bins", "4"]).n_bins == 4
 
 
 def test_the_papers_and_the_pages_defaults_are_pinned():

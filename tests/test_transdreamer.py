@@ -387,11 +387,18 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     assert [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))] == [80, 160, 240, 320]
 
 
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is valid here")
+
+
 @pytest.mark.parametrize("argv,flag", [(["--batch-size", "0"], "--batch-size"), (["--env-id", "Nope-v0"], "--env-id"),
                                        (["--horizon", "40"], "--horizon"), (["--total-steps", "-5"], "--total-steps"),
                                        (["--deter", "30", "--n-head", "4"], "--deter"),
                                        (["--gamma", "1.5"], "--gamma"), (["--view", "side"], "--view"),
-                                       (["--reward-windows", "-0.5"], "--reward-windows")])
+                                       (["--reward-windows", "-0.5"], "--reward-windows"),
+                                       (["--seed", "-1"], "--seed"), (["--threads", "-1"], "--threads"),
+                                       (["--pretrain", "-1"], "--pretrain"), (["--eta-cont", "inf"], "--eta-cont"),
+                                       (["--run-dir", __file__], "--run-dir"),
+                                       pytest.param(["--device", "cuda"], "--device", marks=NO_GPU)])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         td.parse_args(argv)
