@@ -567,9 +567,8 @@ CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", 
 
 def save_checkpoint(path, agent, replay, counters, rng):
     rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
-    state = {"agent": agent.state_dict(), "opts": {k: o.state_dict() for k, o in agent.opts.items()},
-             "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args),
-             "rng": rngs}
+    state = {"agent": agent.state_dict(), "rng": rngs, "opts": {k: o.state_dict() for k, o in agent.opts.items()},
+             "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args)}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
@@ -761,15 +760,18 @@ RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_ever
 def check_resume(args):
     """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+        state = torch.load(args.resume, map_location="cpu", weights_only=True)
+        saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(args.eval_only or "opts" in state, f"--resume: {args.resume} holds weights only: "
+            "no optimiser or replay to go on from; evaluate it with --eval-only")
+    require(args.eval_only or state["counters"]["step"] < args.total_steps,
+            f"--total-steps {args.total_steps}: {args.resume} is at step {state['counters']['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE
     if args.eval_only:  # every setting left at its default is the checkpoint's
         default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items()
-                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]

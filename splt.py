@@ -82,8 +82,8 @@ class Args:
     log_every: int = arg(250, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model in a new run folder, "
+                                 "no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -220,8 +220,7 @@ class SPLT(nn.Module):
     def encode(self, obs_n, act_n, valid):
         """z-scored window (B, T, .), valid (B, T) -> world, policy logits (B, n_w), (B, n_pi)."""
         tok_valid, out = valid.repeat_interleave(2, 1), []  # (B, 2T)
-        for enc, head in ((self.world_enc, self.world_logits),
-                          (self.policy_enc, self.policy_logits)):
+        for enc, head in ((self.world_enc, self.world_logits), (self.policy_enc, self.policy_logits)):
             h, _ = enc(enc.embed(obs_n, act_n), valid=tok_valid)
             w = tok_valid.float()[..., None]
             out.append(head((h * w).sum(1) / w.sum(1).clamp(min=1)))  # mean over the valid tokens
@@ -562,8 +561,7 @@ def main(args):
         data, env_id = load_data(args)
         if not env_id:  # said now, not after training
             print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
-                  "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID",
-                  flush=True)
+                  "evaluated (later: --resume CHECKPOINT --eval-only --env-id ID)", flush=True)
         windows = Windows(data, args.gamma, args.window)
         obs_dim, act_dim = windows.episodes[0]["obs"].shape[1], windows.episodes[0]["act"].shape[1]
         model = SPLT(obs_dim, act_dim, dataset_stats(windows.episodes), args).to(device)
@@ -744,16 +742,19 @@ PLANNING = ("aggregate", "horizon", "context")  # --eval-only may change these
 def check_resume(args):
     """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+        state = torch.load(args.resume, map_location="cpu", weights_only=True)
+        saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(args.eval_only or "opt" in state, f"--resume: {args.resume} holds weights only: "
+            "no optimiser state to go on from; evaluate it with --eval-only")
+    require(args.eval_only or state["step"] < args.train_steps,
+            f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
     if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
         default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items()
-                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]

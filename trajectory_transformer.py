@@ -61,8 +61,7 @@ def arg(default, help):
 
 @dataclass
 class Args:
-    dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | "
-                                         "PATH.npz | minari:ID")
+    dataset: str = arg("car_following", "car_following | car_following_idm | four_rooms | PATH.npz | minari:ID")
     env_id: str = arg("", "env to evaluate in, for a file or Minari dataset (built-ins: their own)")
     task: str = arg("offline_rl", "offline_rl | imitation | goal")
     dataset_steps: int = arg(100_000, "transitions generated for the built-in datasets")
@@ -93,8 +92,8 @@ class Args:
     log_every: int = arg(200, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: --eval-episodes episodes of the checkpoint's model into a new run "
-                                 "folder, no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model in a new run folder, "
+                                 "no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -190,7 +189,7 @@ class GPT(nn.Module):
 
 class Cache:
     """Keys and values for decoding in preallocated buffers, written in place (no copy per token).
-    Only keys a later query may see are kept (never a value's: `GPT._run`), so decoding needs no mask.
+    Only keys a later query may see are kept (no value's: `GPT._run`): decoding needs no mask.
     Level j holds per layer keys and values (2, R_j, heads, room, head size); query row b reads its
     row b % R_j: the real context is one row every beam shares, expanding beams a level over their
     parents (no copy); `keep` (beam selection) gathers the survivors' keys into one level."""
@@ -222,7 +221,7 @@ class Cache:
         self.next = max(self.next, int(pos[-1]) + 1)
 
     def keep(self, index, room):
-        """Beam selection: rows `index` become one level over the first, keys gathered from ancestors."""
+        """Beam selection: rows `index` become one level over the first, their ancestors' keys copied."""
         rest, spare, used = self.levels[1:], self.spare, sum(n for _, n in self.levels[1:])
         self.spare, self.levels = rest[0] if rest else None, self.levels[:1]
         if spare is not None and spare[0].shape[2] == len(index) and spare[0].shape[4] >= used + room:
@@ -252,7 +251,7 @@ class Discretizer:
 
     def __init__(self, data, n_bins, strategy="quantile", extra=None, integer=()):
         """`extra` (rows x k): more values for the first k dims only (goal cells, binned with the
-        state dims); `integer`: dims of integers (a Discrete action), a bin per value from the least."""
+        state dims); `integer`: integer dims (a Discrete action), one bin per value from the least."""
         data = np.asarray(data, np.float64)
         k = 0 if extra is None else extra.shape[1]
         columns = [np.concatenate([data[:, d], extra[:, d]]) if d < k else data[:, d]
@@ -504,7 +503,7 @@ def load_data(args):
 
 
 def env_dims(env_id, goal_dims=None):
-    """The sizes of s (less the goal dims) and a in env `env_id`'s transitions (a Discrete action: 1)."""
+    """Sizes of s (less the goal dims) and a in env `env_id`'s transitions (a Discrete action: 1)."""
     env = envs.make_env(env_id)
     obs, act = env.observation_space, env.action_space
     require(isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1, f"--env-id {env_id}: observation space "
@@ -515,8 +514,7 @@ def env_dims(env_id, goal_dims=None):
 
 def make_optimizer(model, args):
     """AdamW with weight decay on matrices only (linear weights and the output heads), as minGPT."""
-    decay = [p for n, p in model.named_parameters()
-             if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
+    decay = [p for n, p in model.named_parameters() if n.endswith("weight") and p.dim() == 2 and "tok" not in n]
     decay.append(model.head)
     rest = [p for p in model.parameters() if all(p is not q for q in decay)]
     return torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
@@ -616,7 +614,7 @@ def main(args):
         data, env_id = load_data(args)
         if not env_id:  # said now, not after training
             print(f"--dataset {args.dataset} without --env-id: the model is trained and saved, not "
-                  "evaluated; evaluate it later with --resume CHECKPOINT --eval-only --env-id ID", flush=True)
+                  "evaluated (later: --resume CHECKPOINT --eval-only --env-id ID)", flush=True)
         episodes, goals = episode_transitions(data, args.gamma, args.termination_penalty, goal_dims)
         obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
         act_dim, trained = episodes[0].shape[1] - obs_dim - 2, args.context + args.horizon
@@ -746,7 +744,7 @@ def validate(args):
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
         check_resume(args)
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
-    require(args.dataset in BUILT_IN or from_file or args.eval_only, f"--dataset must be one of "  # eval reads none
+    require(args.dataset in BUILT_IN or from_file or args.eval_only, f"--dataset must be one of "
             f"{', '.join(BUILT_IN)}, minari:ID or an existing .npz file, got {args.dataset!r}")
     require(not args.env_id or ":" in args.env_id or args.env_id in gym.registry,  # now, not later
             f"--env-id: unknown environment id {args.env_id!r}")
@@ -760,8 +758,8 @@ def validate(args):
         env_id = BUILT_IN.get(args.dataset, args.env_id)
         require(env_id, f"--eval-only: --env-id names the env to evaluate {args.resume} in")
         D = torch.load(args.resume, map_location="cpu", weights_only=True)["disc"]["edges"].shape[0]
-        require(sum(env_dims(env_id, goal_dims)) + 2 == D, f"--env-id {env_id}: its transitions are not the {D} "
-                f"tokens of {args.resume}'s model")
+        require(sum(env_dims(env_id, goal_dims)) + 2 == D, f"--env-id {env_id}: its "
+                f"transitions are not the {D} tokens of {args.resume}'s model")
         return
     values = 4 if args.dataset == "four_rooms" else 0  # integer actions, a bin each (FourRooms: 4)
     if from_file:
@@ -804,16 +802,19 @@ PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")
 def check_resume(args):
     """Raise ValueError unless --resume is a readable checkpoint trained with the same settings."""
     try:
-        saved = torch.load(args.resume, map_location="cpu", weights_only=True)["args"]
+        state = torch.load(args.resume, map_location="cpu", weights_only=True)
+        saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
-        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint of this script "
-                         f"({type(e).__name__})") from None
+        raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(args.eval_only or "opt" in state, f"--resume: {args.resume} holds weights only: "
+            "no optimiser state to go on from; evaluate it with --eval-only")
+    require(args.eval_only or state["step"] < args.train_steps,
+            f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
     if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
         default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items()
-                    if k in now and k not in RESUMABLE and now[k] == default[k]})
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]

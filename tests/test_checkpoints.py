@@ -55,3 +55,11 @@ def test_checkpoint_evaluates(name, tmp_path):
     assert out["eval_return"] >= least
     free = module.RESUMABLE  # the settings the command line keeps
     assert {k: getattr(args, k) for k in saved if k not in free} == {k: v for k, v in saved.items() if k not in free}
+
+
+@pytest.mark.parametrize("name", sorted(CHECKPOINTS))
+def test_training_on_from_a_weights_only_checkpoint_is_refused_in_one_line(name, capsys):
+    module = CHECKPOINTS[name][0]
+    with pytest.raises(SystemExit):  # no optimiser (or replay) state to go on from: --eval-only is the way
+        module.parse_args(["--resume", os.path.join(ROOT, "checkpoints", name)])
+    assert "holds weights only" in capsys.readouterr().err.strip().splitlines()[-1]
