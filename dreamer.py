@@ -741,7 +741,8 @@ def validate(args):
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
-    require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
+    require(args.eval_only or args.seq_len <= args.prefill < args.total_steps, "--prefill must be "
+            f"at least --seq-len and below --total-steps ({args.total_steps}), got {args.prefill}")
     require(":" in args.env_id or args.env_id in gym.registry, f"--env-id: unknown id "
             f"{args.env_id!r}; try HiddenOrderBalls-v0, InvertedPendulum-v5, Pendulum-v1 or module:id")
     require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),

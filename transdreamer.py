@@ -816,7 +816,8 @@ def validate(args):
                 f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
-    require(args.prefill >= args.seq_len, f"--prefill must be at least --seq-len ({args.seq_len})")
+    require(args.eval_only or args.seq_len <= args.prefill < args.total_steps, "--prefill must be "
+            f"at least --seq-len and below --total-steps ({args.total_steps}), got {args.prefill}")
     require(args.horizon < args.seq_len, f"--horizon ({args.horizon}) must be below --seq-len "
             f"({args.seq_len}): imagined steps use the positions the transformer was trained on")
     require(args.deter % args.n_head == 0, f"--deter ({args.deter}) must divide by --n-head ({args.n_head})")

@@ -40,8 +40,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=1500)
     opts = parser.parse_args()
-    if opts.repeats < 1 or opts.steps < 1000:
-        parser.error("--repeats must be at least 1 and --steps at least 1000 (the quick start's prefill)")
+    if opts.repeats < 1 or opts.steps <= 1000:
+        parser.error("--repeats must be at least 1 and --steps above 1000 (the quick start's prefill)")
     rows = []
     for load in ("idle", "busy"):
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load == "busy" else None

@@ -398,6 +398,7 @@ NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is 
                                        (["--seed", "-1"], "--seed"), (["--threads", "-1"], "--threads"),
                                        (["--pretrain", "-1"], "--pretrain"), (["--eta-cont", "inf"], "--eta-cont"),
                                        (["--run-dir", __file__], "--run-dir"),
+                                       (["--env-id", "CartPole-v1", "--total-steps", "4000"], "--prefill"),
                                        pytest.param(["--device", "cuda"], "--device", marks=NO_GPU)])
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
