@@ -185,10 +185,7 @@ class RSSM(nn.Module):
         """z from the prior's or posterior's statistics; straight-through for categorical latents."""
         if self.latent == "categorical":
             logits = stats.reshape(*stats.shape[:-1], self.stoch, self.classes)
-            if mode:
-                z = F.one_hot(logits.argmax(-1), self.classes).float()
-            else:
-                z = straight_through_sample(logits)
+            z = F.one_hot(logits.argmax(-1), self.classes).float() if mode else straight_through_sample(logits)
             return z.flatten(-2)
         mean, std = gaussian_stats(stats)
         return mean if mode else mean + std * torch.randn_like(std)
@@ -201,8 +198,7 @@ class RSSM(nn.Module):
 
     def obs_step(self, h, z, action, embed, sample=True):
         """Prior step, then the posterior q(z' | h', e'). Returns (h', z', post_stats, prior_stats)."""
-        h = self.gru(self.img_in(torch.cat([z, action], -1)), h)
-        prior = self.prior_net(h)
+        h, _, prior = self.img_step(h, z, action, sample=False)  # as the reference; its z' unused
         post = self.post_net(torch.cat([h, embed], -1))
         return h, self.sample(post, mode=not sample), post, prior
 
