@@ -30,6 +30,7 @@ Deviations from the paper and the reference code (one line each; the reasons on 
  - Entropy bonus 3e-2 with DreamerV3's 1% unimix (reference: 1e-3 Atari, 1e-4 DMC, no unimix).
  - The tanh-Gaussian's entropy is a one-sample estimate, -log pi(a|s); its std starts near 1.
  - `--latent gaussian` keeps the balanced KL (DreamerV1: plain KL(q || p) with 3 free nats).
+ - No PlaNet planner (`--planner cem`): it worked on CartPole, but plans without an actor.
 """
 
 import argparse
