@@ -63,3 +63,16 @@ def test_training_on_from_a_weights_only_checkpoint_is_refused_in_one_line(name,
     with pytest.raises(SystemExit):  # no optimiser (or replay) state to go on from: --eval-only is the way
         module.parse_args(["--resume", os.path.join(ROOT, "checkpoints", name)])
     assert "holds weights only" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("module,budget", [(dreamer, "total_steps"), (transdreamer, "total_steps"),
+                                           (trajectory_transformer, "train_steps"), (splt, "train_steps")])
+def test_resuming_a_run_that_has_used_its_budget_is_refused_in_one_line(module, budget, tmp_path):
+    args = module.Args(run_dir=str(tmp_path / "run"))
+    steps = getattr(args, budget)  # a checkpoint at the last step: nothing left to train
+    path = str(tmp_path / "checkpoint.pt")
+    torch.save({"args": dataclasses.asdict(args), "opts": {}, "opt": {}, "counters": {"step": steps}, "step": steps},
+               path)  # what check_resume reads of a world-model agent's and of a planner's checkpoint
+    with pytest.raises(ValueError, match=rf"^{module.flag(budget)} {steps}: .* is at step {steps} already$"):
+        module.validate(dataclasses.replace(args, resume=path))
+    module.validate(dataclasses.replace(args, resume=path, **{budget: steps + 1}))  # a longer run goes on

@@ -386,11 +386,6 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
     args = _tiny_main_args(tmp_path)
     good = tmp_path / "checkpoint.pt"
     torch.save({"args": dataclasses.asdict(args), "opts": {}, "counters": {"step": 0}}, good)  # what check_resume reads
-    finished = tmp_path / "finished.pt"  # a run at its last step: nothing left to train
-    torch.save({"args": dataclasses.asdict(args), "opts": {}, "counters": {"step": args.total_steps}}, finished)
-    steps = args.total_steps
-    with pytest.raises(ValueError, match=rf"^--total-steps {steps}: .* is at step {steps} already$"):
-        dreamer.validate(dataclasses.replace(args, resume=str(finished)))
     dreamer.validate(dataclasses.replace(args, resume=str(good), total_steps=480))  # a longer run may resume it
     with pytest.raises(ValueError, match=r"^--resume: .* other settings: --deter 32 \(now 64\)$"):
         dreamer.validate(dataclasses.replace(args, resume=str(good), deter=64))

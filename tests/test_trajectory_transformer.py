@@ -361,11 +361,6 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
     args = _tiny_args(tmp_path)
     good = tmp_path / "checkpoint.pt"
     torch.save({"args": dataclasses.asdict(args), "opt": {}, "step": 0}, good)  # what check_resume reads
-    finished = tmp_path / "finished.pt"  # a run at its last step: nothing left to train
-    torch.save({"args": dataclasses.asdict(args), "opt": {}, "step": args.train_steps}, finished)
-    steps = args.train_steps
-    with pytest.raises(ValueError, match=rf"^--train-steps {steps}: .* is at step {steps} already$"):
-        tt.validate(dataclasses.replace(args, resume=str(finished)))
     tt.validate(dataclasses.replace(args, resume=str(good), train_steps=80))  # a longer run may resume it
     with pytest.raises(ValueError, match=r"^--resume: .* other settings: --n-bins 16 \(now 32\)$"):
         tt.validate(dataclasses.replace(args, resume=str(good), n_bins=32))
