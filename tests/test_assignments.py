@@ -69,7 +69,8 @@ def test_the_grading_tests_fail_when_the_function_is_blanked(tmp_path, name, fun
 def test_the_command_line_refuses_bad_input(tmp_path):
     tool = os.path.join(ROOT, "tools", "make_assignment.py")
     for argv, message in ((["--out", str(tmp_path / "a"), "nope.py", "f"], "SCRIPT"),
-                          (["--out", str(tmp_path / "b"), "dreamer.py", "Nope.f"], "no function")):
+                          (["--out", str(tmp_path / "b"), "dreamer.py", "Nope.f"], "no function"),
+                          (["--out", tool, "--assignment", "dreamer"], "exists and is not an empty folder")):
         done = subprocess.run([sys.executable, tool, *argv], capture_output=True, text=True)
         assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
     assert inspect.getdoc(ma.make_assignment)

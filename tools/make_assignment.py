@@ -162,8 +162,8 @@ def make_assignment(out, script, names):
     if not script.endswith(".py") or not os.path.isfile(path):
         raise ValueError(f"SCRIPT: no Python file {script!r} in the repository")
     blanked = blank(open(path).read(), names)
-    if os.path.exists(out) and os.listdir(out):
-        raise ValueError(f"--out: {out} exists and is not empty")
+    if os.path.isfile(out) or os.path.exists(out) and os.listdir(out):
+        raise ValueError(f"--out: {out} exists and is not an empty folder")
     answers, report = answer_lines(open(path).read(), names), {"blanked": [], "left out": []}
     for rel in repository_files():
         if rel in INSTRUCTOR_ONLY:
