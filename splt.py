@@ -776,7 +776,7 @@ def parse_args(argv=None):
     args = Args(**vars(parser.parse_args(argv)))
     try:
         validate(args)
-    except ValueError as e:
+    except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing
         parser.error(str(e))
     return args
 

@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 HIDE = '''import sys
 
@@ -46,3 +48,16 @@ assert result["eval_episodes"] == 1
 ''')
     assert "tensorboard is not installed: logging to metrics.csv only" in out
     assert os.path.isfile(tmp_path / "s" / "metrics.csv")
+
+
+@pytest.mark.parametrize("script,argv,says", [
+    ("dreamer", ["--env-id", "InvertedPendulum-v5"], 'MuJoCo is not installed, run `pip install "gymnasium[mujoco]"`'),
+    ("transdreamer", ["--env-id", "InvertedPendulum-v5"], "MuJoCo is not installed"),
+    ("trajectory_transformer", ["--dataset", "minari:mujoco/hopper/medium-v0"], "needs the minari package"),
+    ("splt", ["--dataset", "minari:mujoco/hopper/medium-v0"], "needs the minari package: pip install"),
+])
+def test_a_flag_that_needs_a_missing_optional_package_ends_in_one_line_naming_it(script, argv, says):
+    done = subprocess.run([sys.executable, "-c", HIDE + f"import {script}\n{script}.parse_args({argv!r})"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert says in done.stderr.strip().splitlines()[-1]
