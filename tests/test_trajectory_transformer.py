@@ -354,7 +354,7 @@ NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is 
 def test_bad_flags_exit_naming_the_flag(argv, flag, capsys):
     with pytest.raises(SystemExit):
         tt.parse_args(argv)
-    assert flag in capsys.readouterr().err
+    assert flag in capsys.readouterr().err.strip().splitlines()[-1]  # the error line, not the usage that lists all
 
 
 def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
