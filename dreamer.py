@@ -317,9 +317,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 @contextmanager
 def frozen(module):
     """No parameter of `module` gets a gradient inside the block (gradients flow through it)."""
-    params = [p for p in module.parameters() if p.requires_grad]
-    for p in params:
-        p.requires_grad_(False)
+    params = [p.requires_grad_(False) for p in module.parameters() if p.requires_grad]
     try:
         yield
     finally:
@@ -641,11 +639,10 @@ def main(args):
     ep_return, recent_returns, metrics, pending_eval, final = 0.0, [], {}, {}, {}
     # The loop: act, store the step, learn every `train_every` steps, evaluate, log, checkpoint.
     for step in range(counters["step"] + 1, args.total_steps + 1):
-        obs = as_obs(obs)
         # act: sampled actions; random ones while the replay fills (the state holds those)
         given = from_env_action(space.sample(), space) if replay.size < args.prefill else None
-        action, state = agent.act(torch.as_tensor(obs, device=device)[None], state, explore=True,
-                                  action=given)
+        x = torch.as_tensor(as_obs(obs), device=device)[None]
+        action, state = agent.act(x, state, explore=True, action=given)
         obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         replay.add(obs, action[0].cpu().numpy(), reward, 0.0 if terminated else 1.0, 0.0)
         ep_return += reward
@@ -665,11 +662,10 @@ def main(args):
         wall = wall0 + time.time() - start
         # evaluate with the mode action, on the eval env and its own seeds
         if step % args.eval_every == 0 or step == args.total_steps:
-            eval_return, eval_success = evaluate(agent, eval_envs, args.eval_episodes, device,
-                                                 10_000 + step)
-            pending_eval = {"eval_return": eval_return, "eval_success": eval_success}
-            writer.add_scalar("charts/eval_return", eval_return, step)
-            writer.add_scalar("charts/eval_success", eval_success, step)
+            ret, success = evaluate(agent, eval_envs, args.eval_episodes, device, 10_000 + step)
+            pending_eval = {"eval_return": ret, "eval_success": success}
+            writer.add_scalar("charts/eval_return", ret, step)
+            writer.add_scalar("charts/eval_success", success, step)
             final = dict(pending_eval, step=step, wall_min=wall / 60)
         # log: a CSV row, TensorBoard scalars and one printed line
         if step % args.log_every == 0 or step == args.total_steps:
@@ -719,7 +715,8 @@ RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfi
          (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),
          (("kl_balance", "gamma", "lambda_", "reward_windows"), lambda v: 0 <= v <= 1, "in [0, 1]"),
          (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
-         (("actor_unimix",), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
+         (("actor_unimix",), lambda v: 0 <= v < 1, "in [0, 1)"),  # (flags, test, rule)
+         *[((k,), lambda v, c=c: v in c, "one of " + ", ".join(c)) for k, c in CHOICES.items()]]
 
 
 def require(ok, message):
@@ -733,11 +730,12 @@ def validate(args):
     for names, ok, rule in RULES:
         for name in names:
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
-    for name, allowed in CHOICES.items():
-        require(getattr(args, name) in allowed,
-                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
+    ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
+    require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"
+            " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
     require(args.eval_only or args.seq_len <= args.prefill < args.total_steps, "--prefill must be "
             f"at least --seq-len and below --total-steps ({args.total_steps}), got {args.prefill}")
     require(":" in args.env_id or args.env_id in gym.registry, f"--env-id: unknown id "
@@ -767,9 +765,9 @@ def check_resume(args):
     require(args.eval_only or state["counters"]["step"] < args.total_steps,
             f"--total-steps {args.total_steps}: {args.resume} is at step {state['counters']['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE
-    if args.eval_only:  # every setting left at its default is the checkpoint's
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
+    if args.eval_only:  # every setting not given (in Python: at its default) is the checkpoint's
+        given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and k not in given})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
@@ -788,8 +786,10 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
-    args = Args(**vars(parser.parse_args(argv)))
+        parser.add_argument(flag(field.name), dest=field.name, default=argparse.SUPPRESS, help=help_, **kind)
+    given = vars(parser.parse_args(argv))  # only the flags on the command line
+    args = Args(**given)
+    args.given = set(given)  # check_resume: --eval-only takes the rest from the checkpoint
     try:
         validate(args)
     except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing

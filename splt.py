@@ -82,8 +82,7 @@ class Args:
     log_every: int = arg(250, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model in a new run folder, "
-                                 "no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "with --resume: evaluate the model, no training; unset settings: the checkpoint's")
     run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -198,8 +197,7 @@ class SPLT(nn.Module):
         self.world_dec = Transformer(obs_dim, act_dim, causal=True, **size)
         self.policy_dec = Transformer(obs_dim, act_dim, causal=True, **size)
         C = args.n_embd
-        self.world_logits = nn.Linear(C, args.n_world)
-        self.policy_logits = nn.Linear(C, args.n_policy)
+        self.world_logits, self.policy_logits = nn.Linear(C, args.n_world), nn.Linear(C, args.n_policy)
         self.world_bits = nn.Parameter(torch.randn(2, args.n_world, C) * 0.02)  # [bit 0 | bit 1]
         self.policy_bits = nn.Parameter(torch.randn(2, args.n_policy, C) * 0.02)
         self.world_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
@@ -228,8 +226,7 @@ class SPLT(nn.Module):
 
     def latent_offset(self, z, which):
         """Bits z (B, n) -> (B, 1, C): bit k picks bits[z_k, k]; their mean; Linear + LN."""
-        bits, combine = (self.world_bits, self.world_combine) if which == "world" else \
-            (self.policy_bits, self.policy_combine)
+        bits, combine = getattr(self, which + "_bits"), getattr(self, which + "_combine")
         chosen = z[..., None] * bits[1] + (1 - z[..., None]) * bits[0]  # (B, n, C)
         return combine(chosen.mean(1))[:, None]
 
@@ -664,7 +661,8 @@ NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "beta", "action_wei
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
          (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
-         (("dropout",), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
+         (("dropout",), lambda v: 0 <= v < 1, "in [0, 1)"),  # (flags, test, rule)
+         *[((k,), lambda v, c=c: v in c, "one of " + ", ".join(c)) for k, c in CHOICES.items()]]
 
 
 def require(ok, message):
@@ -679,16 +677,16 @@ def validate(args):
         for name in names:
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     bits = args.n_world + args.n_policy
-    require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; "
-            f"use at most 10 bits")
+    require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; use at most 10")
     require(args.context + args.horizon <= args.window, f"--context + --horizon ({args.context + args.horizon}) "
             f"must fit in --window ({args.window}) transitions, the length the decoders learn")
     require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
-    for name, allowed in CHOICES.items():
-        require(getattr(args, name) in allowed,
-                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
+    ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
+    require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"
+            " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
@@ -752,9 +750,9 @@ def check_resume(args):
             f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
+    if args.eval_only:  # every setting not given (in Python: at its default) is the checkpoint's
+        given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and k not in given})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
@@ -772,8 +770,10 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
-    args = Args(**vars(parser.parse_args(argv)))
+        parser.add_argument(flag(field.name), dest=field.name, default=argparse.SUPPRESS, help=help_, **kind)
+    given = vars(parser.parse_args(argv))  # only the flags on the command line
+    args = Args(**given)
+    args.given = set(given)  # check_resume: --eval-only takes the rest from the checkpoint
     try:
         validate(args)
     except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing

@@ -245,13 +245,18 @@ def returns_to_go(rewards, gamma):
 
 
 class Discretizer:
-    """Per-dimension bins fitted on `data` (rows x dims). quantile: each bin holds an equal share of
-    the data; uniform: equal widths from min to max. encode(x) -> bin in 0..n_bins-1 (clipped);
-    decode(bin) -> midpoint."""
+    """Per-dimension bins: edges (dims, n_bins + 1), from `fit` or a checkpoint. encode(x) -> bin in
+    0..n_bins-1 (clipped); decode(bin) -> midpoint."""
 
-    def __init__(self, data, n_bins, strategy="quantile", extra=None, integer=()):
-        """`extra` (rows x k): more values for the first k dims only (goal cells, binned with the
-        state dims); `integer`: integer dims (a Discrete action), one bin per value from the least."""
+    def __init__(self, edges):
+        self.edges, self.n_bins = edges, edges.shape[1] - 1
+        self.centers = 0.5 * (edges[:, 1:] + edges[:, :-1])  # (dims, n_bins)
+
+    @classmethod
+    def fit(cls, data, n_bins, strategy="quantile", extra=None, integer=()):
+        """Bins fitted on `data` (rows x dims): quantile (equal shares) or uniform (equal widths).
+        `extra` (rows x k): more values of the first k dims (goal cells, in the state dims' bins);
+        `integer`: integer dims (a Discrete action), a bin per value."""
         data = np.asarray(data, np.float64)
         k = 0 if extra is None else extra.shape[1]
         columns = [np.concatenate([data[:, d], extra[:, d]]) if d < k else data[:, d]
@@ -261,8 +266,7 @@ class Discretizer:
         edges = np.stack([edges_of(c) for c in columns])  # n_bins + 1 edges per dimension
         for d in integer:  # bin k holds the value min + k: a rare action never shares a bin
             edges[d] = columns[d].min() - 0.5 + np.arange(n_bins + 1)
-        self.edges, self.n_bins = edges, n_bins  # (dims, n_bins + 1)
-        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])  # (dims, n_bins)
+        return cls(edges)
 
     def encode(self, x, dims=None):
         """x (..., len(dims)) -> bins; `dims`: the fitted dimensions x holds (default: all)."""
@@ -276,13 +280,6 @@ class Discretizer:
         bins = np.asarray(bins)
         dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
         return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
-
-    @classmethod
-    def from_state_dict(cls, state):
-        self = cls.__new__(cls)
-        self.edges, self.n_bins = state["edges"].numpy(), state["edges"].shape[1] - 1
-        self.centers = 0.5 * (self.edges[:, 1:] + self.edges[:, :-1])
-        return self
 
 
 def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
@@ -531,9 +528,8 @@ def learning_rate(step, args):
 
 def batch_loss(model, bins, mask, goals, weights):
     x, y, m = bins[:, :-1], bins[:, 1:], mask[:, 1:]  # teacher forcing: token i predicts i + 1
-    logits = model(x, 0, goal=goals)
     w = weights[torch.arange(1, bins.shape[1], device=bins.device) % model.D]
-    return tt_loss(logits, y, m, w)
+    return tt_loss(model(x, 0, goal=goals), y, m, w)
 
 
 def to_env_action(bins, disc, dims, space):
@@ -619,8 +615,8 @@ def main(args):
         obs_dim = data["observations"].shape[1] - (len(goal_dims) if goal_dims else 0)
         act_dim, trained = episodes[0].shape[1] - obs_dim - 2, args.context + args.horizon
         integer = [obs_dim] if data["actions"].dtype.kind in "iu" else []  # a Discrete action
-        goal_rows = np.stack(goals) if goals else None  # goal cells share the state dims' bins
-        disc = Discretizer(np.concatenate(episodes), args.n_bins, args.strategy, goal_rows, integer)
+        cells = np.stack(goals) if goals else None  # goal cells share the state dims' bins
+        disc = Discretizer.fit(np.concatenate(episodes), args.n_bins, args.strategy, cells, integer)
     D, length = obs_dim + act_dim + 2, args.context + args.horizon
     model = GPT(D, args.n_bins, trained * D, args.n_layer, args.n_head, args.n_embd, args.dropout,
                 goal_dim=len(goal_dims) if goal_dims else 0).to(device)
@@ -629,7 +625,7 @@ def main(args):
     step = 0
     if args.resume:
         model.load_state_dict(state["model"])
-        disc, step = Discretizer.from_state_dict(state["disc"]), state["step"]
+        disc, step = Discretizer(state["disc"]["edges"].numpy()), state["step"]
         if not args.eval_only:  # a weights-only checkpoint has no optimiser or generator states
             opt.load_state_dict(state["opt"])
             rng.bit_generator.state = state["rng"]["numpy"]
@@ -718,7 +714,8 @@ NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "action_weight"]
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
          (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
-         (("cdf_act", "dropout"), lambda v: 0 <= v < 1, "in [0, 1)")]  # (flags, test, rule)
+         (("cdf_act", "dropout"), lambda v: 0 <= v < 1, "in [0, 1)"),  # (flags, test, rule)
+         *[((k,), lambda v, c=c: v in c, "one of " + ", ".join(c)) for k, c in CHOICES.items()]]
 
 
 def require(ok, message):
@@ -734,11 +731,12 @@ def validate(args):
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     require(args.n_bins >= 2, f"--n-bins must be at least 2, got {args.n_bins}")
     require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
-    for name, allowed in CHOICES.items():
-        require(getattr(args, name) in allowed,
-                f"{flag(name)} must be one of {', '.join(allowed)}, got {getattr(args, name)!r}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
+    ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
+    require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"
+            " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
     if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
@@ -812,9 +810,9 @@ def check_resume(args):
             f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
-    if args.eval_only:  # every setting left at its default, planning too, is the checkpoint's
-        default = dataclasses.asdict(Args())
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and now[k] == default[k]})
+    if args.eval_only:  # every setting not given (in Python: at its default) is the checkpoint's
+        given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])
+        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and k not in given})
         vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
@@ -835,8 +833,10 @@ def parse_args(argv=None):
         kind = dict(action=argparse.BooleanOptionalAction) if boolean else dict(
             type=field.type, choices=CHOICES.get(field.name), metavar=field.type.__name__.upper())
         help_ += "" if boolean or field.default == "" else f" (default: {field.default})"
-        parser.add_argument(flag(field.name), dest=field.name, default=field.default, help=help_, **kind)
-    args = Args(**vars(parser.parse_args(argv)))
+        parser.add_argument(flag(field.name), dest=field.name, default=argparse.SUPPRESS, help=help_, **kind)
+    given = vars(parser.parse_args(argv))  # only the flags on the command line
+    args = Args(**given)
+    args.given = set(given)  # check_resume: --eval-only takes the rest from the checkpoint
     try:
         validate(args)
     except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing

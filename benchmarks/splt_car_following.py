@@ -17,6 +17,7 @@ figure and table go to runs/docs/splt/; --update-docs writes the committed copie
 import copy
 import csv
 import os
+import shutil
 import sys
 import time
 
@@ -87,6 +88,12 @@ def episode_trace(planner, seed, lead_stops):
     return np.array(trace)
 
 
+def fresh(folder, argv):
+    """The benchmark's own run folder: a new run replaces the last one (unless it resumes it)."""
+    if "--resume" not in argv:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def main():
     argv = [a for a in sys.argv[1:] if a not in ("--skip-tt", "--update-docs")]
     out_dir = os.path.join(ROOT, *([] if "--update-docs" in sys.argv else ["runs"]), "docs", "splt")
@@ -105,11 +112,12 @@ def main():
         except Exception as e:  # missing, truncated, another script's: one line, not a traceback
             sys.exit(f"--checkpoint: {checkpoint} is not a readable splt.py checkpoint ({type(e).__name__}: {e})")
         flags = [f"--{k.replace('_', '-')}={v}" for k, v in vars(args).items()
-                 if k != "eval_only"]  # the checkpoint's settings as a command line (a training run's: no eval-only)
+                 if k not in ("eval_only", "run_dir", "resume")]  # its settings as a command line, no folders
         args, out = splt.parse_args(flags + argv), None
         if args.threads:
             torch.set_num_threads(args.threads)
     else:
+        fresh("runs/bench_splt_car_following", argv)
         args = splt.parse_args(["--run-dir", "runs/bench_splt_car_following"] + argv)
         out = splt.main(args)
         model, _ = splt.load_model(os.path.join(out["run_dir"], "checkpoint.pt"))
@@ -130,6 +138,7 @@ def main():
     if "--skip-tt" not in sys.argv:
         import trajectory_transformer as tt
 
+        fresh("runs/bench_splt_tt", [])
         tt_args = tt.parse_args(["--dataset", "car_following", "--dataset-steps", str(args.dataset_steps),
                                  "--seed", str(args.seed), "--run-dir", "runs/bench_splt_tt"] + TT_FLAGS)
         tt_out = tt.main(tt_args)

@@ -10,6 +10,7 @@ penalty changes and what the lowest reward bin decodes to, with and without it.
 """
 
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -21,6 +22,8 @@ import trajectory_transformer as tt  # noqa: E402
 
 def main():
     flags = ["--dataset", "car_following", "--task", "offline_rl", "--run-dir", "runs/bench_tt_car_following"]
+    if "--resume" not in sys.argv:  # the benchmark's own folder: a new run replaces the last one
+        shutil.rmtree("runs/bench_tt_car_following", ignore_errors=True)
     args = tt.parse_args(flags + sys.argv[1:])
     out = tt.main(args)
     data = envs.car_following_dataset(args.dataset_steps, args.seed)
@@ -40,7 +43,7 @@ def main():
         fits = []
         for penalty in (0.0, args.termination_penalty):
             x = np.concatenate(tt.episode_transitions(data, args.gamma, penalty)[0])
-            disc = tt.Discretizer(x, args.n_bins, args.strategy)
+            disc = tt.Discretizer.fit(x, args.n_bins, args.strategy)
             fits.append((disc.encode(x), disc.centers[-2][0]))
         (bins0, low0), (bins1, low1) = fits
         print(f"--termination-penalty {args.termination_penalty}: {(bins0 != bins1).sum()} of {bins0.size} tokens "

@@ -27,7 +27,7 @@ def load_planner(path):
         args = tt.Args(**state["args"])
     except Exception as e:  # missing, truncated, another script's: one line, not a traceback
         sys.exit(f"{path}: not a readable trajectory_transformer.py checkpoint ({type(e).__name__}: {e})")
-    disc = tt.Discretizer.from_state_dict(state["disc"])
+    disc = tt.Discretizer(state["disc"]["edges"].numpy())
     D = disc.centers.shape[0]  # tokens per transition
     length = args.context + args.horizon
     model = tt.GPT(D, args.n_bins, length * D, args.n_layer, args.n_head, args.n_embd, args.dropout)

@@ -12,6 +12,7 @@ and compares the success rate with the dataset's own episodes and a random polic
 """
 
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -27,6 +28,8 @@ def main():
     task = sys.argv[1]
     flags = {"imitation": ["--dataset", "car_following_idm", "--task", "imitation"],
              "goal": ["--dataset", "four_rooms", "--task", "goal", "--strategy", "uniform"]}[task]
+    if "--resume" not in sys.argv:  # the benchmark's own folder: a new run replaces the last one
+        shutil.rmtree(f"runs/bench_tt_{task}", ignore_errors=True)
     args = tt.parse_args(flags + ["--run-dir", f"runs/bench_tt_{task}"] + sys.argv[2:])
     out = tt.main(args)
     decoding = f"beam {args.beam_width}" if args.decode == "beam" else f"sampled after a {args.cdf_act} top-p cut"

@@ -80,7 +80,7 @@ def time_evaluation(episodes=10):
     for env_id, name in CHECKPOINTS.items():
         state = torch.load(os.path.join(ROOT, "checkpoints", name), map_location="cpu", weights_only=True)
         args = tt.Args(**{**state["args"], "eval_episodes": episodes})
-        disc = tt.Discretizer.from_state_dict(state["disc"])
+        disc = tt.Discretizer(state["disc"]["edges"].numpy())
         goal_dims = envs.FourRooms.goal_dims if args.task == "goal" else None
         obs_dim, act_dim = tt.env_dims(env_id, goal_dims)
         D = obs_dim + act_dim + 2
@@ -122,7 +122,7 @@ def main():
     D = obs_dim + act_dim + 2
     args = tt.Args(horizon=15, context=5, beam_width=128, n_expand=2, n_embd=128, n_layer=4, n_head=4, n_bins=100)
     rng = np.random.default_rng(0)
-    disc = tt.Discretizer(rng.normal(size=(10_000, D)), args.n_bins)
+    disc = tt.Discretizer.fit(rng.normal(size=(10_000, D)), args.n_bins)
     torch.manual_seed(0)
     model = tt.GPT(D, args.n_bins, (args.context + args.horizon) * D, args.n_layer, args.n_head, args.n_embd,
                    0.0).eval()

@@ -63,7 +63,10 @@ def run(method, extra):
     else:
         sys.exit(f"unknown method {method!r}: trajectory_transformer or splt")
     args = module.parse_args(SHARED + OWN[method] + extra)
+    fresh = not (args.run_dir or args.resume)  # the benchmark's own folder: a new run replaces the last
     args.run_dir = args.run_dir or f"runs/bench_{method}_vs_seed{args.seed}"
+    if fresh:
+        shutil.rmtree(args.run_dir, ignore_errors=True)
     out = module.main(args)
     training = os.path.join(os.path.dirname(CSV), "..", method, f"car_following_seed{args.seed}_training.csv")
     os.makedirs(os.path.dirname(training), exist_ok=True)
@@ -148,7 +151,7 @@ def health(method, steps=(1000, 5000, 15000)):
         import trajectory_transformer as tt
 
         x = np.concatenate(tt.episode_transitions(data, 0.99, 0.0)[0])
-        bins = tt.Discretizer(x, 100).encode(x)
+        bins = tt.Discretizer.fit(x, 100).encode(x)
         p = [np.bincount(bins[:, d], minlength=100) / len(bins) for d in range(bins.shape[1])]
         entropy = np.array([-(q[q > 0] * np.log(q[q > 0])).sum() for q in p])  # each dimension's own, nats
         w = tt.token_weights(x.shape[1] - 3, 1, 5.0)

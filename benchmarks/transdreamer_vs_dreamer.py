@@ -70,7 +70,10 @@ def run(algo, task, extra):
             sys.exit("--tag needs a name")
         tag, extra = "_" + extra[i + 1], extra[:i] + extra[i + 2:]
     args = module.parse_args(TASKS[task] + extra)
+    fresh = not (args.run_dir or args.resume)  # the benchmark's own folder: a new run replaces the last
     args.run_dir = args.run_dir or f"runs/bench_{algo}{tag}_{task}_seed{args.seed}"
+    if fresh:
+        shutil.rmtree(args.run_dir, ignore_errors=True)
     result = module.main(args)
     os.makedirs(os.path.join(DOCS, algo), exist_ok=True)
     stem = os.path.join(DOCS, algo, f"{TASK_NAMES[task]}{tag}_seed{args.seed}")

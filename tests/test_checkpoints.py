@@ -76,3 +76,41 @@ def test_resuming_a_run_that_has_used_its_budget_is_refused_in_one_line(module, 
     with pytest.raises(ValueError, match=rf"^{module.flag(budget)} {steps}: .* is at step {steps} already$"):
         module.validate(dataclasses.replace(args, resume=path))
     module.validate(dataclasses.replace(args, resume=path, **{budget: steps + 1}))  # a longer run goes on
+
+
+@pytest.mark.parametrize("module", [dreamer, transdreamer, trajectory_transformer, splt])
+def test_a_new_run_never_writes_over_an_earlier_one(module, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = module.Args(run_dir=str(run), threads=1)
+    module.validate(args)  # a folder that holds no run yet (here: none at all)
+    run.mkdir()
+    (run / "config.json").write_text("{}")  # what main writes first into a run's folder
+    with pytest.raises(SystemExit):  # a fresh run would truncate its metrics and replace its checkpoint
+        module.parse_args(["--run-dir", str(run)])
+    assert "holds an earlier run" in capsys.readouterr().err.strip().splitlines()[-1]
+    path = str(run / "checkpoint.pt")
+    torch.save({"args": dataclasses.asdict(args), "opts": {}, "opt": {}, "counters": {"step": 1}, "step": 1}, path)
+    module.validate(dataclasses.replace(args, resume=path))  # going on with that run in its own folder is the way
+    for other in (dataclasses.replace(args, resume=path, eval_only=True),  # an evaluation writes its own config.json
+                  dataclasses.replace(args, resume=str(tmp_path / "elsewhere.pt"))):
+        torch.save(torch.load(path, weights_only=True), tmp_path / "elsewhere.pt")
+        with pytest.raises(ValueError, match=r"^--run-dir .* holds an earlier run"):
+            module.validate(other)
+
+
+def test_a_flag_given_with_eval_only_is_kept_even_at_its_default_value(capsys):
+    path = os.path.join(ROOT, "checkpoints", "trajectory_transformer_four_rooms_goal_seed0.pt")
+    saved = torch.load(path, weights_only=True)["args"]
+    assert saved["decode"] == "sample" and trajectory_transformer.Args.decode == "beam"  # planned by sampling
+    args = trajectory_transformer.parse_args(["--resume", path, "--eval-only", "--decode", "beam"])
+    assert args.decode == "beam" and args.cdf_act == saved["cdf_act"] != trajectory_transformer.Args.cdf_act
+    trajectory_transformer.validate(args)  # as main() does again: a given flag stays given
+    assert args.decode == "beam" and args.cdf_act == saved["cdf_act"]
+    python = trajectory_transformer.Args(resume=path, eval_only=True, decode="beam")  # from Python: at its default
+    trajectory_transformer.validate(python)
+    assert python.decode == "sample"
+    for module, name, flags in ((trajectory_transformer, os.path.basename(path), ["--task", "offline_rl"]),
+                                (dreamer, "dreamer_cartpole_seed0.pt", ["--env-id", "HiddenOrderBalls-v0"])):
+        with pytest.raises(SystemExit):  # a training setting given at its default is compared, not replaced
+            module.parse_args(["--resume", os.path.join(ROOT, "checkpoints", name), "--eval-only"] + flags)
+        assert f"{flags[0]} " in capsys.readouterr().err.strip().splitlines()[-1].split("other settings: ")[1]

@@ -613,7 +613,8 @@ def test_eval_only_evaluates_a_checkpoint_and_its_weights_alone(tmp_path, capsys
     args = _tiny_main_args(tmp_path / "eval", resume=ckpt, eval_only=True, eval_episodes=2, total_steps=300)
     first = dreamer.main(args)
     assert first["step"] == 240 and np.isfinite(first["eval_return"]) and first["eval_episodes"] == 2
-    assert dreamer.main(args)["eval_return"] == first["eval_return"]  # seeded evaluation: the same episodes
+    again = dataclasses.replace(args, run_dir=str(tmp_path / "again"))  # (a new folder: nothing is overwritten)
+    assert dreamer.main(again)["eval_return"] == first["eval_return"]  # seeded evaluation: the same episodes
     assert open(ckpt, "rb").read() == before and not os.path.exists(os.path.join(args.run_dir, "checkpoint.pt"))
     saved = torch.load(ckpt, weights_only=True)["args"]  # `--resume X --eval-only` alone: its settings
     adopted = vars(dreamer.parse_args(["--resume", ckpt, "--eval-only"]))

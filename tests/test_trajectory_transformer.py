@@ -16,7 +16,7 @@ TINY = dict(n_layer=2, n_head=2, n_embd=32, dropout=0.0)
 
 def test_uniform_round_trip_error_is_at_most_half_a_bin():
     data = np.random.default_rng(0).uniform(-3, 5, size=(1000, 2))
-    disc = tt.Discretizer(data, 20, "uniform")
+    disc = tt.Discretizer.fit(data, 20, "uniform")
     lo, hi = data.min(0), data.max(0)  # the fitted range
     x = np.random.default_rng(1).uniform(lo, hi, size=(500, 2))
     err = np.abs(disc.decode(disc.encode(x)) - x)
@@ -26,14 +26,14 @@ def test_uniform_round_trip_error_is_at_most_half_a_bin():
 
 def test_quantile_bins_hold_equal_shares():
     data = np.random.default_rng(0).exponential(size=(1000, 3))  # skewed: uniform bins would be very uneven
-    disc = tt.Discretizer(data, 10, "quantile")
+    disc = tt.Discretizer.fit(data, 10, "quantile")
     for d in range(3):
         counts = np.bincount(disc.encode(data)[:, d], minlength=10)
         assert counts.min() >= 99 and counts.max() <= 101
 
 
 def test_out_of_range_values_clip_to_the_end_bins():
-    disc = tt.Discretizer(np.linspace(0, 1, 101)[:, None], 10, "uniform")
+    disc = tt.Discretizer.fit(np.linspace(0, 1, 101)[:, None], 10, "uniform")
     np.testing.assert_array_equal(disc.encode(np.array([[-5.0], [0.0], [1.0], [7.0]]))[:, 0], [0, 0, 9, 9])
     assert disc.decode(np.array([[9]]))[0, 0] == pytest.approx(0.95)  # the last bin's midpoint
 
@@ -152,7 +152,7 @@ def _planner_pair(task):
     for p in model.parameters():  # spread-out logits, so that beams differ
         torch.nn.init.normal_(p, std=0.5)
     rng = np.random.default_rng(0)
-    disc = tt.Discretizer(rng.normal(size=(500, D)), n_bins)
+    disc = tt.Discretizer.fit(rng.normal(size=(500, D)), n_bins)
     context = [disc.encode(rng.normal(size=D)) for _ in range(2)]
     obs = rng.normal(size=obs_dim)
     return [cls(model, disc, args, obs_dim, act_dim, "cpu") for cls in (tt.Planner, RecomputePlanner)], context, obs
@@ -214,7 +214,7 @@ def test_evaluation_in_batches_returns_the_episodes_one_at_a_time():
     # returns and env steps (episodes that end early leave the batch)
     data = tt.envs.car_following_dataset(1000, seed=0)
     episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
-    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    disc = tt.Discretizer.fit(np.concatenate(episodes), 16)
     args = tt.Args(**{**TINY, "horizon": 2, "context": 2, "beam_width": 3, "n_bins": 16, "eval_episodes": 3,
                       "task": "imitation"})
     torch.manual_seed(0)
@@ -249,7 +249,7 @@ def test_trajectory_beam_search_beats_the_action_greedy_choice():
                     rows.append(torch.tensor([1.0, 1e-9, 1e-9, 1e-9]))
             return log(torch.stack(rows))
 
-    disc = tt.Discretizer(np.random.default_rng(0).normal(size=(100, 4)), 4)
+    disc = tt.Discretizer.fit(np.random.default_rng(0).normal(size=(100, 4)), 4)
     for width, horizon, first in ((2, 1, 1), (2, 2, 1), (1, 2, 0)):  # a beam of one is greedy
         args = tt.Args(**{**TINY, "beam_width": width, "horizon": horizon, "n_bins": 4, "task": "imitation"})
         planner = HandBuilt(None, disc, args, obs_dim=1, act_dim=1, device="cpu")
@@ -297,7 +297,7 @@ def _tiny_args(tmp_path, **kw):
 def test_training_lowers_the_loss_on_a_fixed_batch():
     data = tt.envs.car_following_dataset(2000, seed=0)
     episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
-    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    disc = tt.Discretizer.fit(np.concatenate(episodes), 16)
     windows = tt.Windows(episodes, disc, 4)
     bins, mask, _ = windows.sample(16, np.random.default_rng(0))
     torch.manual_seed(0)
@@ -332,7 +332,7 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     model.load_state_dict(state["model"])
     bins = torch.randint(0, 16, (2, 27))
     assert not torch.allclose(model.eval()(bins)[0], fresh.eval()(bins)[0])  # the trained weights were saved
-    disc = tt.Discretizer.from_state_dict(state["disc"])
+    disc = tt.Discretizer(state["disc"]["edges"].numpy())
     assert disc.edges.shape == (7, 17) and state["step"] == 40
     resumed = tt.main(_tiny_args(tmp_path, train_steps=60, resume=str(tmp_path / "run" / "checkpoint.pt")))
     assert resumed["step"] == 60
@@ -387,7 +387,7 @@ def test_planning_horizon_stops_at_the_episode_end():
     # CarFollowing-v0 ends after 40 steps: with horizon 3 the last two plans may only look 2 and 1 transitions ahead
     data = tt.envs.car_following_dataset(1000, seed=0)
     episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
-    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    disc = tt.Discretizer.fit(np.concatenate(episodes), 16)
     args = tt.Args(**{**TINY, "horizon": 3, "context": 2, "beam_width": 2, "n_bins": 16, "eval_episodes": 1})
     torch.manual_seed(0)
     model = tt.GPT(7, 16, 5 * 7, args.n_layer, args.n_head, args.n_embd, 0.0).eval()
@@ -410,7 +410,7 @@ def test_planning_horizon_stops_at_the_episode_end():
 # values a plausible bug would change (each pinned by hand; tools/mutants.py plants the bugs)
 # ---------------------------------------------------------------------------------------------------------------
 def test_a_value_on_a_bin_edge_goes_to_the_upper_bin():
-    disc = tt.Discretizer(np.array([[0.0], [1.0]]), 10, strategy="uniform")  # edges 0, 0.1, ..., 1
+    disc = tt.Discretizer.fit(np.array([[0.0], [1.0]]), 10, strategy="uniform")  # edges 0, 0.1, ..., 1
     np.testing.assert_array_equal(disc.encode(np.array([[0.5], [0.0], [0.1], [1.0]]))[:, 0], [5, 0, 1, 9])
 
 
@@ -420,9 +420,9 @@ def test_integer_actions_get_one_bin_each_and_come_back_as_the_envs_values():
     # shares 0.6 / 0.395 / 0.004 / 0.001 of actions -1, 0, 1, 2 (a Discrete(4, start=-1)): quantile bins alone put
     # the two rare actions in one bin; integer bins give each its own, and the env gets the value back
     actions = np.repeat(np.arange(-1.0, 3.0), [600, 395, 4, 1])[:, None]
-    merged = tt.Discretizer(actions, 16)
+    merged = tt.Discretizer.fit(actions, 16)
     assert merged.encode(np.array([1.0]), dims=[0]) == merged.encode(np.array([2.0]), dims=[0])
-    disc = tt.Discretizer(actions, 16, integer=[0])
+    disc = tt.Discretizer.fit(actions, 16, integer=[0])
     np.testing.assert_array_equal(disc.encode(np.arange(-1.0, 3.0)[:, None]).ravel(), [0, 1, 2, 3])
     space = gym.spaces.Discrete(4, start=-1)
     for a in range(-1, 3):
@@ -432,7 +432,7 @@ def test_integer_actions_get_one_bin_each_and_come_back_as_the_envs_values():
 def test_goal_cells_share_the_state_bins_and_stay_out_of_the_other_fits():
     # the goals (extra rows for dims 0 and 1) widen the state dims' range; dim 2 is fitted on the data alone
     data = np.array([[0.0, 0.0, 5.0], [1.0, 1.0, 6.0]])
-    disc = tt.Discretizer(data, 4, "uniform", extra=np.array([[3.0, 2.0]]))
+    disc = tt.Discretizer.fit(data, 4, "uniform", extra=np.array([[3.0, 2.0]]))
     np.testing.assert_allclose(disc.edges, [np.linspace(0, 3, 5), np.linspace(0, 2, 5), np.linspace(5, 6, 5)])
 
 
@@ -473,8 +473,8 @@ def test_batch_loss_masks_each_prediction_by_its_target_token():
 def test_plan_scores_expected_reward_plus_discounted_terminal_value(monkeypatch):
     # horizon 1, 2 bins, gamma 0.5; reward logits ln [0.25, 0.75] over centres [1, 3], value ln [0.5, 0.5] over [2, 6]:
     # E[r] = 0.25 + 2.25 = 2.5, E[V] = 1 + 3 = 4, score = 2.5 + 0.5 * 4 = 4.5
-    disc = tt.Discretizer.from_state_dict({"edges": torch.tensor(
-        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]], dtype=torch.float64)})
+    disc = tt.Discretizer(np.array(
+        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]]))
     args = tt.Args(**{**TINY, "horizon": 1, "beam_width": 1, "n_expand": 1, "n_bins": 2, "gamma": 0.5})
     following = iter([torch.log(torch.tensor([[0.25, 0.75]])), torch.log(torch.tensor([[0.5, 0.5]])),
                       torch.zeros(1, 2)])  # after the action token: r's logits, then V's, then s'
@@ -567,7 +567,7 @@ def test_a_long_evaluation_says_how_far_it_is(capsys):
     # runs alone
     data = tt.envs.car_following_dataset(1000, seed=0)
     episodes, _ = tt.episode_transitions(data, 0.99, 0.0)
-    disc = tt.Discretizer(np.concatenate(episodes), 16)
+    disc = tt.Discretizer.fit(np.concatenate(episodes), 16)
     args = tt.Args(**{**TINY, "horizon": 1, "context": 1, "beam_width": 1, "n_expand": 1, "n_bins": 16,
                       "eval_episodes": 3})
     torch.manual_seed(0)
@@ -725,8 +725,8 @@ def test_each_episode_of_a_batch_executes_its_own_best_beam(monkeypatch):
     # reward's bins (centres 1 and 3) score episode 0's actions 0 / 1 at E[r] 1.2 / 2.8 and episode 1's at 1.4 /
     # 2.6 (the value adds the same to all), so both episodes execute action 1 (a best beam read across episodes
     # would give episode 1 action 0)
-    disc = tt.Discretizer.from_state_dict({"edges": torch.tensor(
-        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]], dtype=torch.float64)})
+    disc = tt.Discretizer(np.array(
+        [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 2.0, 4.0], [0.0, 4.0, 8.0]]))
     args = tt.Args(**{**TINY, "horizon": 1, "beam_width": 2, "n_expand": 1, "n_bins": 2, "gamma": 0.5})
 
     class StubCache:
@@ -756,9 +756,9 @@ def test_each_episode_of_a_batch_executes_its_own_best_beam(monkeypatch):
 def _fed_tokens(task, schedule):
     """The tokens each planner feeds (one row: beam 1, expansion 1, horizon 2, s and a one token each, 3 bins), with
     a stubbed model: the prefix's logits put the action on bin 1, the i-th fed token's logits are schedule[i]."""
-    edges = torch.tensor([[-3.0, -1.0, 1.0, 3.0]] * 4, dtype=torch.float64)  # every dim: centres -2, 0, 2
+    edges = np.array([[-3.0, -1.0, 1.0, 3.0]] * 4)  # every dim: centres -2, 0, 2
     args = tt.Args(**{**TINY, "horizon": 2, "beam_width": 1, "n_expand": 1, "n_bins": 3, "task": task})
-    planner = tt.Planner(None, tt.Discretizer.from_state_dict({"edges": edges}), args, obs_dim=1, act_dim=1,
+    planner = tt.Planner(None, tt.Discretizer(edges), args, obs_dim=1, act_dim=1,
                          device="cpu")
     fed, following = [], iter(torch.log(torch.tensor(schedule))[:, None])
     planner.prefix = lambda contexts, obs, goals=None: (torch.log(torch.tensor([[1e-6, 1.0, 1e-6]])), History())
@@ -783,8 +783,8 @@ def test_the_planners_feed_each_token_of_a_transition_in_order():
 
 
 def test_a_real_transition_enters_the_context_with_the_bin_of_a_zero_value():
-    edges = torch.tensor([[-3.0, -1.0, 1.0, 3.0]] * 3 + [[-1.0, -0.5, 0.5, 1.0]], dtype=torch.float64)
-    disc = tt.Discretizer.from_state_dict({"edges": edges})
+    edges = np.array([[-3.0, -1.0, 1.0, 3.0]] * 3 + [[-1.0, -0.5, 0.5, 1.0]])
+    disc = tt.Discretizer(edges)
     planner = tt.Planner(None, disc, tt.Args(**{**TINY, "n_bins": 3}), obs_dim=1, act_dim=1, device="cpu")
     # s = -2.5 (bin 0), a = 0.4 (bin 1), r = 2.9 (bin 2); V's placeholder is the bin holding 0: [-0.5, 0.5) is bin 1
     assert planner.context_entry(np.array([-2.5]), 0.4, 2.9).tolist() == [0, 1, 2, 1]
