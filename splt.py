@@ -676,11 +676,6 @@ def validate(args):
     for names, ok, rule in RULES:
         for name in names:
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
-    bits = args.n_world + args.n_policy
-    require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; use at most 10")
-    require(args.context + args.horizon <= args.window, f"--context + --horizon ({args.context + args.horizon}) "
-            f"must fit in --window ({args.window}) transitions, the length the decoders learn")
-    require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
     require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
     earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
@@ -689,8 +684,13 @@ def validate(args):
             " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:  # first: --eval-only takes the dataset and the unset settings from it
+    if args.resume:  # first: --eval-only takes the dataset and the unset settings, sizes too, from it
         check_resume(args)
+    bits = args.n_world + args.n_policy
+    require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; use at most 10")
+    require(args.context + args.horizon <= args.window, f"--context + --horizon ({args.context + args.horizon}) "
+            f"must fit in --window ({args.window}) transitions, the length the decoders learn")
+    require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
     from_file = args.dataset.startswith("minari:") or os.path.isfile(args.dataset)
     require(args.dataset == "car_following" or from_file or args.eval_only,  # --eval-only reads no dataset
             f"--dataset must be car_following, minari:ID or an existing .npz file, got {args.dataset!r}")

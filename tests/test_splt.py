@@ -364,6 +364,16 @@ def test_rollout_score_adds_the_discounted_final_return_to_go():
 # ---------------------------------------------------------------------------------------------------------------
 # evaluation from a checkpoint
 # ---------------------------------------------------------------------------------------------------------------
+def test_eval_only_fits_the_plan_to_the_window_of_the_checkpoint(tmp_path, capsys):
+    path = str(tmp_path / "weights.pt")  # a weights-only checkpoint trained on windows of 12 transitions
+    torch.save({"args": dataclasses.asdict(splt.Args(window=12, context=3, horizon=5)), "step": 1, "model": {}}, path)
+    args = splt.parse_args(["--resume", path, "--eval-only", "--horizon", "7"])  # 3 + 7 fit in 12 (not in 10)
+    assert (args.window, args.context, args.horizon) == (12, 3, 7)
+    with pytest.raises(SystemExit):  # 6 + 7 do not: one line naming the checkpoint's window
+        splt.parse_args(["--resume", path, "--eval-only", "--horizon", "7", "--context", "6"])
+    assert "must fit in --window (12)" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
 def test_eval_only_compares_min_and_max_from_one_model(tmp_path, capsys):
     out = splt.main(_tiny_args(tmp_path / "train"))
     ckpt = os.path.join(out["run_dir"], "checkpoint.pt")
