@@ -806,14 +806,14 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
     require(args.eval_only or "opt" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser state to go on from; evaluate it with --eval-only")
-    require(args.eval_only or state["step"] < args.train_steps,
-            f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
-    if args.eval_only:  # every setting not given (in Python: at its default) is the checkpoint's
-        given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and k not in given})
-        vars(args).update(now)
+    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # or: not default
+    own = RESUMABLE if args.eval_only else ("resume", "run_dir", "threads", "device", "eval_only")
+    now.update({k: v for k, v in saved.items() if k in now and k not in own and k not in given})
+    vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
+    require(args.eval_only or state["step"] < args.train_steps,
+            f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
     require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")

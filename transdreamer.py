@@ -814,6 +814,10 @@ def validate(args):
     ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
     require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"
             " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
+    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
+    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
+    if args.resume:  # first: the settings not given are the checkpoint's
+        check_resume(args)
     require(args.eval_only or args.seq_len <= args.prefill < args.total_steps, "--prefill must be "
             f"at least --seq-len and below --total-steps ({args.total_steps}), got {args.prefill}")
     require(args.horizon < args.seq_len, f"--horizon ({args.horizon}) must be below --seq-len "
@@ -824,10 +828,6 @@ def validate(args):
     require(args.env_id != "HiddenOrderBalls-v0" or 1 <= args.num_balls <= len(envs.BALL_COLOURS),
             f"--num-balls must be in 1..{len(envs.BALL_COLOURS)}, got {args.num_balls}")
     make_env(args)  # its observation and action spaces
-    require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
-    require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:
-        check_resume(args)
 
 
 RESUMABLE = ("total_steps", "resume", "run_dir", "threads", "device", "eval_every", "eval_episodes",
@@ -843,13 +843,13 @@ def check_resume(args):
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
     require(args.eval_only or "opts" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser or replay to go on from; evaluate it with --eval-only")
+    now, free = dataclasses.asdict(args), RESUMABLE
+    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # or: not default
+    own = RESUMABLE if args.eval_only else ("resume", "run_dir", "threads", "device", "eval_only")
+    now.update({k: v for k, v in saved.items() if k in now and k not in own and k not in given})
+    vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
     require(args.eval_only or state["counters"]["step"] < args.total_steps,
             f"--total-steps {args.total_steps}: {args.resume} is at step {state['counters']['step']} already")
-    now, free = dataclasses.asdict(args), RESUMABLE
-    if args.eval_only:  # every setting not given (in Python: at its default) is the checkpoint's
-        given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])
-        now.update({k: v for k, v in saved.items() if k in now and k not in RESUMABLE and k not in given})
-        vars(args).update(now)
     differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
               for k, v in now.items() if k not in free and saved.get(k) != v]
     require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")

@@ -114,3 +114,19 @@ def test_a_flag_given_with_eval_only_is_kept_even_at_its_default_value(capsys):
         with pytest.raises(SystemExit):  # a training setting given at its default is compared, not replaced
             module.parse_args(["--resume", os.path.join(ROOT, "checkpoints", name), "--eval-only"] + flags)
         assert f"{flags[0]} " in capsys.readouterr().err.strip().splitlines()[-1].split("other settings: ")[1]
+
+
+@pytest.mark.parametrize("module,budget,own", [(dreamer, "total_steps", {"prefill": 40}), (transdreamer, "total_steps",
+                                               {"prefill": 40}), (trajectory_transformer, "train_steps", {}),
+                                               (splt, "train_steps", {})])
+def test_resume_alone_goes_on_with_the_runs_own_settings(module, budget, own, tmp_path, capsys):
+    run = module.Args(run_dir=str(tmp_path / "run"), seed=3, log_every=7, **{budget: 100}, **own)  # not the defaults
+    path = str(tmp_path / "checkpoint.pt")
+    torch.save({"args": dataclasses.asdict(run), "opts": {}, "opt": {}, "counters": {"step": 10}, "step": 10}, path)
+    args = module.parse_args(["--resume", path])  # a crashed run goes on as it was: its seed, budget and logging
+    assert (args.seed, getattr(args, budget), args.log_every, args.run_dir) == (3, 100, 7, "")
+    args = module.parse_args(["--resume", path, module.flag(budget), "80", "--log-every", "1000"])  # given: kept
+    assert (args.seed, getattr(args, budget), args.log_every) == (3, 80, 1000)
+    with pytest.raises(SystemExit):  # a training setting given, at its default value too, must match the run's
+        module.parse_args(["--resume", path, "--seed", "0"])
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith("other settings: --seed 3 (now 0)")
