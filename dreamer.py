@@ -789,7 +789,7 @@ def parse_args(argv=None):
         parser.add_argument(flag(field.name), dest=field.name, default=argparse.SUPPRESS, help=help_, **kind)
     given = vars(parser.parse_args(argv))  # only the flags on the command line
     args = Args(**given)
-    args.given = set(given)  # check_resume: --eval-only takes the rest from the checkpoint
+    args.given = set(given)  # check_resume: --resume takes the rest from the checkpoint
     try:
         validate(args)
     except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing

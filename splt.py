@@ -684,7 +684,7 @@ def validate(args):
             " holds an earlier run: name a new folder, or continue it: --resume its checkpoint.pt")
     require(args.resume or not args.eval_only, "--eval-only needs --resume CHECKPOINT, the model")
     require(not args.resume or os.path.isfile(args.resume), f"--resume: no checkpoint at {args.resume!r}")
-    if args.resume:  # first: --eval-only takes the dataset and the unset settings, sizes too, from it
+    if args.resume:  # first: the settings not given are the checkpoint's, sizes and dataset too
         check_resume(args)
     bits = args.n_world + args.n_policy
     require(bits <= 10, f"--n-world + --n-policy = {bits} bits would plan with {2 ** bits} candidates; use at most 10")
@@ -773,7 +773,7 @@ def parse_args(argv=None):
         parser.add_argument(flag(field.name), dest=field.name, default=argparse.SUPPRESS, help=help_, **kind)
     given = vars(parser.parse_args(argv))  # only the flags on the command line
     args = Args(**given)
-    args.given = set(given)  # check_resume: --eval-only takes the rest from the checkpoint
+    args.given = set(given)  # check_resume: --resume takes the rest from the checkpoint
     try:
         validate(args)
     except (ValueError, ImportError, gym.error.Error) as e:  # or an optional package missing
