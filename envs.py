@@ -113,8 +113,7 @@ class HiddenOrderBalls(gym.Env):
 
     def step(self, action):
         action = _checked(action, self.action_space)
-        self.steps += 1
-        reward = 0.0
+        self.steps, reward = self.steps + 1, 0.0
         row = int(min(max(self.agent_cell[0] + MOVES[action][0], 0), self.size - 1))
         col = int(min(max(self.agent_cell[1] + MOVES[action][1], 0), self.size - 1))
         ball = next((b for b in range(self.num_balls) if self.visible[b] and self.ball_cells[b] == (row, col)), None)
@@ -443,7 +442,8 @@ def load_dataset(path):
             data = {k: f[k] for k in f.files}
     except Exception as e:  # truncated zip, not an npz, pickled objects (dict observations) ...
         hint = "; dict observations are not supported: flatten them (gymnasium.wrappers.FlattenObservation)"
-        raise ValueError(f"dataset file {path!r} is unreadable: {e}{hint if 'Object arrays' in str(e) else ''}") from e
+        why = "not an .npz file" if "pickled" in str(e) else str(e)  # numpy's words suggest unpickling it
+        raise ValueError(f"dataset file {path!r} is unreadable: {why}{hint if 'Object arrays' in why else ''}") from e
     return _validated(data, f"dataset file {path!r}")
 
 

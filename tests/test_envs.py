@@ -375,6 +375,10 @@ def test_load_bad_files(tmp_path):
     truncated.write_bytes(open(good, "rb").read()[:200])
     with pytest.raises(ValueError, match="unreadable"):
         envs.load_dataset(str(truncated))
+    text = tmp_path / "notes.npz"
+    text.write_text("not a dataset")
+    with pytest.raises(ValueError, match=r"unreadable: not an \.npz file$"):  # not numpy's advice to unpickle it
+        envs.load_dataset(str(text))
     wrong = {k: v for k, v in _tiny_dataset().items() if k != "rewards"}
     np.savez(tmp_path / "wrong.npz", **wrong)
     with pytest.raises(ValueError, match="rewards"):
