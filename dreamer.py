@@ -426,16 +426,14 @@ class Dreamer(nn.Module):
 
     def initial_state(self, device, n=1):
         """The acting state (h, z, a_{t-1}) of n episodes before their first observation."""
-        h, z = self.wm.rssm.initial(n, device)
-        return h, z, torch.zeros(n, self.act_dim, device=device)
+        return (*self.wm.rssm.initial(n, device), torch.zeros(n, self.act_dim, device=device))
 
     @torch.no_grad()
     def act(self, obs, state, explore, action=None):
         """Update the belief with real observations (n, ...) and choose actions (n, A) in [-1, 1]
         or one-hot; or execute `action` (A,) (the random prefill; the same random draws either way).
         Returns the actions and the state (h_t, z_t, a_t)."""
-        h, z, prev_action = state
-        h, z, _, _ = self.wm.rssm.obs_step(h, z, prev_action, self.wm.encoder(obs))
+        h, z, _, _ = self.wm.rssm.obs_step(*state, self.wm.encoder(obs))  # state: h, z, a_{t-1}
         feat = torch.cat([h, z], -1)
         chosen = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
         action = chosen if action is None else torch.as_tensor(action, device=z.device)[None]
@@ -627,10 +625,12 @@ def main(args):
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
-    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    path = os.path.join(run_dir, "metrics.csv")  # it exists for a run resumed in its own folder
+    old = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    csv_file = open(path, "w", newline="")
     log = csv.DictWriter(csv_file, CSV_FIELDS)
-    if csv_file.tell() == 0:
-        log.writeheader()
+    log.writeheader()
+    log.writerows(r for r in old if int(r["step"]) <= counters["step"])  # up to the checkpoint
 
     obs, _ = env.reset(seed=args.seed + counters["step"])
     replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)

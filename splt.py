@@ -587,10 +587,12 @@ def main(args):
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
     fields = ["step", "loss", "action", "state", "reward", "value", "kl_world", "kl_policy", "lr",
               "steps_per_s", "eval_return", "eval_crash_rate"]
-    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    path = os.path.join(run_dir, "metrics.csv")  # it exists for a run resumed in its own folder
+    old = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    csv_file = open(path, "w", newline="")
     log = csv.DictWriter(csv_file, fields)
-    if csv_file.tell() == 0:
-        log.writeheader()
+    log.writeheader()
+    log.writerows(r for r in old if int(r["step"]) <= step)  # up to the checkpoint
 
     model.train()
     start, step0, totals, row = time.time(), step, [], {}
@@ -617,8 +619,7 @@ def main(args):
             for k in ["loss", *pieces]:
                 writer.add_scalar(f"losses/{k}", row[k], step)
             shown = " | ".join(f"{k} {row[k]:.3f}" for k in ("action", "state", "reward", "value"))
-            print(f"step {step} | loss {row['loss']:.4f} | {shown} |",
-                  f"{row['steps_per_s']:.1f} steps/s", flush=True)
+            print(f"step {step} | loss {row['loss']:.4f} | {shown} | {row['steps_per_s']:.1f} steps/s", flush=True)
             totals = []
         # checkpoint: weights, optimiser and random states, written atomically
         if step % args.checkpoint_every == 0 or step == args.train_steps:
@@ -628,8 +629,7 @@ def main(args):
               "steps_per_s": (step - step0) / (time.time() - start) if step > step0 else math.nan}
     # evaluate: the planner on the env's episodes (CarFollowing-v0: the planners' protocol)
     if env_id:
-        model.eval()
-        planner = Planner(model, args, envs.make_env(env_id).action_space, device)
+        planner = Planner(model.eval(), args, envs.make_env(env_id).action_space, device)
         t0 = time.time()
         with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes each time
             torch.manual_seed(args.seed)

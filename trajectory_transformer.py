@@ -643,10 +643,12 @@ def main(args):
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
-    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    path = os.path.join(run_dir, "metrics.csv")  # it exists for a run resumed in its own folder
+    old = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    csv_file = open(path, "w", newline="")
     log = csv.DictWriter(csv_file, ["step", "loss", "lr", "tokens_per_s", "eval_return", "eval_success"])
-    if csv_file.tell() == 0:
-        log.writeheader()
+    log.writeheader()
+    log.writerows(r for r in old if int(r["step"]) <= step)  # up to the checkpoint
     if not args.eval_only:
         windows = Windows(episodes, disc, length, goals)  # after --resume: the checkpoint's bins
         print(f"{len(episodes)} episodes, {sum(map(len, episodes))} transitions of {D} tokens; "
@@ -672,8 +674,7 @@ def main(args):
             log.writerow(row)
             csv_file.flush()
             writer.add_scalar("losses/train", row["loss"], step)
-            print(f"step {step} | loss {row['loss']:.4f} | lr {row['lr']:.2e} | {tps:.0f} tokens/s",
-                  flush=True)
+            print(f"step {step} | loss {row['loss']:.4f} | lr {row['lr']:.2e} | {tps:.0f} tokens/s", flush=True)
             losses = []
         if step % args.checkpoint_every == 0 or step == args.train_steps:
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), model, opt, disc, step, args, rng)
@@ -681,8 +682,7 @@ def main(args):
     last_loss = float(np.mean(losses)) if losses else row["loss"] if step > step0 else float("nan")
     result = {"run_dir": run_dir, "step": max(step, step0), "loss": last_loss}
     if env_id:
-        model.eval()
-        planner = Planner(model, disc, args, obs_dim, act_dim, device)
+        planner = Planner(model.eval(), disc, args, obs_dim, act_dim, device)
         t0 = time.time()
         with torch.random.fork_rng(devices=[]):  # its own generator: the same episodes each time
             torch.manual_seed(args.seed)

@@ -428,8 +428,7 @@ class TransDreamer(nn.Module):
         shared = [tuple(x.transpose(0, 1).reshape(nh, B * C, hs) for x in kv) for kv in start["kv"]]
         own = torch.arange(B, device=dev)[None, :, None] == start["b"][:, None, None]  # (K, B, 1)
         shared_ok = (own & key_ok[:, None]).reshape(K, 1, 1, B * C)
-        empty = torch.zeros(K, nh, 0, hs, device=dev)
-        layers = [(empty, empty) for _ in tssm.blocks]  # the imagined tokens' keys and values
+        layers = [None] * len(tssm.blocks)  # the imagined tokens' keys and values: none yet
         h, z = start["h"], start["z"]
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
         for i in range(H):
@@ -516,8 +515,7 @@ class TransDreamer(nn.Module):
         new = tokens if cache is None else tokens[:, -1:]
         causal = torch.ones(m, m, dtype=torch.bool, device=tokens.device).tril()[-new.shape[1]:]
         pos = torch.arange(m - new.shape[1], m, device=tokens.device).expand(n, -1)
-        tssm = self.wm.tssm
-        out, cache = tssm.transformer(tssm.token(new), pos, causal[None, None], cache, last=True)
+        out, cache = self.wm.tssm.transformer(self.wm.tssm.token(new), pos, causal[None, None], cache, last=True)
         return out[:, -1], cache
 
 
@@ -706,10 +704,12 @@ def main(args):
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)
-    csv_file = open(os.path.join(run_dir, "metrics.csv"), "a" if args.resume else "w", newline="")
+    path = os.path.join(run_dir, "metrics.csv")  # it exists for a run resumed in its own folder
+    old = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    csv_file = open(path, "w", newline="")
     log = csv.DictWriter(csv_file, CSV_FIELDS)
-    if csv_file.tell() == 0:
-        log.writeheader()
+    log.writeheader()
+    log.writerows(r for r in old if int(r["step"]) <= counters["step"])  # up to the checkpoint
 
     obs, _ = env.reset(seed=args.seed + counters["step"])
     replay.add(obs, np.zeros(act_dim), 0.0, 1.0, 1.0)

@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import math
 import os
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -328,10 +329,15 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
         torch.manual_seed(5)
         actions.append(agent.act(obs, agent.initial_state("cpu"), explore=False)[0])
     torch.testing.assert_close(actions[0], actions[1])
+    shutil.copy(run / "checkpoint.pt", tmp_path / "at_240.pt")
     resumed = dreamer.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
     assert resumed["step"] == 320 and resumed["updates"] > counters["updates"]
     steps = [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
     assert steps == [80, 160, 240, 320]  # continued where it stopped
+    shutil.copy(tmp_path / "at_240.pt", run / "checkpoint.pt")  # as if it had crashed after logging step 320
+    dreamer.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [80, 160, 240, 320] and rows[-1]["eval_return"]  # step 320 once
 
 
 def test_open_loop_prediction_shapes():

@@ -1,8 +1,10 @@
 """trajectory_transformer.py: discretization, tokens, loss and beam search by hand; cache equals recompute."""
 
+import csv
 import dataclasses
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -334,8 +336,14 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     assert not torch.allclose(model.eval()(bins)[0], fresh.eval()(bins)[0])  # the trained weights were saved
     disc = tt.Discretizer(state["disc"]["edges"].numpy())
     assert disc.edges.shape == (7, 17) and state["step"] == 40
-    resumed = tt.main(_tiny_args(tmp_path, train_steps=60, resume=str(tmp_path / "run" / "checkpoint.pt")))
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    shutil.copy(path, tmp_path / "at_40.pt")
+    resumed = tt.main(_tiny_args(tmp_path, train_steps=60, resume=path))
     assert resumed["step"] == 60
+    shutil.copy(tmp_path / "at_40.pt", path)  # as if it had crashed after logging step 60
+    tt.main(_tiny_args(tmp_path, train_steps=60, resume=path))
+    steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "run" / "metrics.csv"))]
+    assert steps == sorted(steps) and steps.count(60) == 2 and steps.count(40) == 2  # a training and an eval row each
 
 
 NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="--device cuda is valid here")
