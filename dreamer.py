@@ -763,7 +763,7 @@ def check_resume(args):
     require(args.eval_only or "opts" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser or replay to go on from; evaluate it with --eval-only")
     now, free = dataclasses.asdict(args), RESUMABLE
-    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # or: not default
+    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # Python: not at default
     own = RESUMABLE if args.eval_only else ("resume", "run_dir", "threads", "device", "eval_only")
     now.update({k: v for k, v in saved.items() if k in now and k not in own and k not in given})
     vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's

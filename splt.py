@@ -748,7 +748,7 @@ def check_resume(args):
             "no optimiser state to go on from; evaluate it with --eval-only")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
     free += ("env_id",) if args.eval_only and not saved.get("env_id") else ()  # name one now
-    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # or: not default
+    given = getattr(args, "given", [k for k, v in now.items() if v != getattr(Args, k)])  # Python: not at default
     own = RESUMABLE if args.eval_only else ("resume", "run_dir", "threads", "device", "eval_only")
     now.update({k: v for k, v in saved.items() if k in now and k not in own and k not in given})
     vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
