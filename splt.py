@@ -579,9 +579,9 @@ def main(args):
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
-    try:  # TensorBoard is optional: without it metrics.csv is the whole log
+    try:  # TensorBoard is optional (metrics.csv is the log); purge_step hides a crash's later steps
         from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(run_dir)
+        writer = SummaryWriter(run_dir, purge_step=step + 1 if args.resume else None)
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)

@@ -698,9 +698,9 @@ def main(args):
     counters = {"step": 0, "updates": 0, "episodes": 0, "wall": 0.0}
     if args.resume:
         counters = load_checkpoint(args.resume, agent, replay, rng)
-    try:  # TensorBoard is optional: without it metrics.csv is the whole log
+    try:  # TensorBoard is optional (metrics.csv is the log); purge_step hides a crash's later steps
         from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(run_dir)
+        writer = SummaryWriter(run_dir, purge_step=counters["step"] + 1 if args.resume else None)
     except ImportError:
         print("tensorboard is not installed: logging to metrics.csv only", flush=True)
         writer = types.SimpleNamespace(add_scalar=lambda *args: None, close=lambda: None)

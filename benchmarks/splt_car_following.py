@@ -90,7 +90,7 @@ def episode_trace(planner, seed, lead_stops):
 
 def fresh(folder, argv):
     """The benchmark's own run folder: a new run replaces the last one (unless it resumes it)."""
-    if "--resume" not in argv:
+    if not any(a.split("=")[0] == "--resume" for a in argv):  # --resume PATH or --resume=PATH
         shutil.rmtree(folder, ignore_errors=True)
 
 

@@ -22,7 +22,7 @@ import trajectory_transformer as tt  # noqa: E402
 
 def main():
     flags = ["--dataset", "car_following", "--task", "offline_rl", "--run-dir", "runs/bench_tt_car_following"]
-    if "--resume" not in sys.argv:  # the benchmark's own folder: a new run replaces the last one
+    if not any(a.split("=")[0] == "--resume" for a in sys.argv):  # a new run replaces the last one
         shutil.rmtree("runs/bench_tt_car_following", ignore_errors=True)
     args = tt.parse_args(flags + sys.argv[1:])
     out = tt.main(args)

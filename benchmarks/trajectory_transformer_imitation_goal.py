@@ -28,7 +28,7 @@ def main():
     task = sys.argv[1]
     flags = {"imitation": ["--dataset", "car_following_idm", "--task", "imitation"],
              "goal": ["--dataset", "four_rooms", "--task", "goal", "--strategy", "uniform"]}[task]
-    if "--resume" not in sys.argv:  # the benchmark's own folder: a new run replaces the last one
+    if not any(a.split("=")[0] == "--resume" for a in sys.argv):  # a new run replaces the last one
         shutil.rmtree(f"runs/bench_tt_{task}", ignore_errors=True)
     args = tt.parse_args(flags + ["--run-dir", f"runs/bench_tt_{task}"] + sys.argv[2:])
     out = tt.main(args)

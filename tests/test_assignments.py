@@ -5,6 +5,7 @@ import ast
 import csv
 import inspect
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -81,6 +82,9 @@ def test_every_planted_bug_still_finds_its_line():
     for name, module, old, new, test_file, _ in mutants.MUTANTS:
         assert open(os.path.join(ROOT, module)).read().count(old) == 1, name
         assert old != new and os.path.isfile(os.path.join(ROOT, "tests", test_file)), name
+    for page in ("README.md", "docs/assignments.md"):  # the pages count the bugs it plants
+        counts = re.findall(r"plants (\d+) plausible bugs", open(os.path.join(ROOT, page)).read())
+        assert counts == [str(len(mutants.MUTANTS))], page
 
 
 @pytest.mark.parametrize("name", sorted(ma.ASSIGNMENTS))

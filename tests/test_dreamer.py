@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import dreamer
 import envs
@@ -338,6 +339,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     dreamer.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert [int(r["step"]) for r in rows] == [80, 160, 240, 320] and rows[-1]["eval_return"]  # step 320 once
+    events = EventAccumulator(str(run))  # TensorBoard: the crashed run's step 320 hidden, the new one kept
+    assert [e.step for e in events.Reload().Scalars("losses/model_loss")] == [160, 240, 320]  # none before 100
 
 
 def test_open_loop_prediction_shapes():
