@@ -77,6 +77,13 @@ def test_the_command_line_refuses_bad_input(tmp_path):
     assert inspect.getdoc(ma.make_assignment)
 
 
+def test_the_handout_gives_each_answer_s_size_as_make_assignment_counts_it():
+    page = " ".join(open(os.path.join(ROOT, "docs", "assignments.md")).read().split())
+    sizes = re.search(r"the answers are (.*?) lines of code", page).group(1)  # "19 (envs), 29 (dreamer), ..."
+    assert {name: int(n) for n, name in re.findall(r"(\d+) \((\w+)\)", sizes)} == {
+        name: ma.answer_size(script, functions) for name, (script, functions, _, _) in ma.ASSIGNMENTS.items()}
+
+
 def test_every_planted_bug_still_finds_its_line():
     # tools/mutants.py applies each bug as a substitution of text that must occur exactly once in its module
     for name, module, old, new, test_file, _ in mutants.MUTANTS:
