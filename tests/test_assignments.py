@@ -16,6 +16,7 @@ from tools import grade, mutants
 from tools import make_assignment as ma
 
 ROOT = ma.ROOT
+NO_PLUGINS = dict(os.environ, PYTEST_DISABLE_PLUGIN_AUTOLOAD="1")  # the tests need none: seconds per run saved
 
 
 def test_blank_keeps_the_signature_decorators_and_docstring():
@@ -62,7 +63,7 @@ def test_the_grading_tests_fail_when_the_function_is_blanked(tmp_path, name, fun
     ma.make_assignment(str(out), script, [function])
     assert "NotImplementedError" in (out / script).read_text()
     done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file,
-                           "-k", expr], cwd=out, capture_output=True, text=True, timeout=600)
+                           "-k", expr], cwd=out, env=NO_PLUGINS, capture_output=True, text=True, timeout=600)
     assert done.returncode == 1, done.stdout[-2000:]  # 1: tests failed (5 would mean none was collected)
     assert "NotImplementedError" in done.stdout
 
@@ -126,7 +127,7 @@ def test_the_reference_answers_pass_the_grading_tests_of_a_student_copy(tmp_path
         return
     shutil.copy(os.path.join(ROOT, script), tmp_path / script)  # a student who wrote the reference's answers
     done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file, "-k", expr],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                          cwd=tmp_path, env=NO_PLUGINS, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:]
 
 

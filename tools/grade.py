@@ -87,7 +87,8 @@ def run_tests(folder, test_file, tests, time_limit):
     selection = ["-k", tests] if isinstance(tests, str) else [f"{test_file}::{t}" for t in tests]
     cmd = [sys.executable, "-m", "pytest", "-q", "-o", "addopts=", "-p", "no:cacheprovider", "-p", "grade_limit",
            f"--junitxml={report}", *([test_file] if isinstance(tests, str) else []), *selection]
-    env = dict(os.environ, GRADE_TIME_LIMIT=str(time_limit), PYTHONPATH=folder, OMP_NUM_THREADS="1")
+    env = dict(os.environ, GRADE_TIME_LIMIT=str(time_limit), PYTHONPATH=folder, OMP_NUM_THREADS="1",
+               PYTEST_DISABLE_PLUGIN_AUTOLOAD="1")  # only grade_limit: no plugin installed here changes a grade
     try:
         subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True,
                        timeout=60 + 100 * time_limit)  # a backstop: the plugin stops each test first

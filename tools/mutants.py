@@ -344,7 +344,8 @@ def run_one(mutant, timeout):
         open(path, "w").write(text.replace(old, new))
         cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", os.path.join("tests", test)]
         try:
-            done = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=timeout)
+            done = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=timeout,
+                                  env=dict(os.environ, PYTEST_DISABLE_PLUGIN_AUTOLOAD="1"))  # none needed
         except subprocess.TimeoutExpired:
             return "caught (timeout)"
         return "caught" if done.returncode != 0 else "survived"
