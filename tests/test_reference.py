@@ -130,9 +130,10 @@ def test_pages_are_read_in_one_sitting_and_the_front_page_is_short():
 
 
 def test_benchmarks_hold_only_what_pages_cite_and_research_lists_its_studies():
-    cited = "\n".join(_read(p) for p in PAGES + ["docs/envs.md", "README.md"])
+    cited, index = "\n".join(_read(p) for p in PAGES + ["docs/envs.md", "README.md"]), _read("benchmarks/README.md")
     for script in glob.glob("benchmarks/*.py", root_dir=ROOT):
         assert os.path.basename(script) in cited, f"{script}: no page uses it (research/ holds the studies)"
+        assert f"| `{os.path.basename(script)}` |" in index, f"{script}: not in benchmarks/README.md's table"
     index = _read("research/README.md")
     for page in glob.glob("research/*.md", root_dir=ROOT):
         assert page.endswith("README.md") or os.path.basename(page) in index
