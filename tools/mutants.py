@@ -1,6 +1,6 @@
 """Plant plausible bugs, one at a time, and check that the grading tests catch each.
 
-    python tools/mutants.py                 # every bug in MUTANTS (one thread: about 17 min; two halves side by side: 10)
+    python tools/mutants.py                 # every bug in MUTANTS (one thread: 17 min; two halves side by side: 10)
     python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
     python tools/mutants.py --list          # the bugs, without running anything
 
