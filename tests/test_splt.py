@@ -1,12 +1,15 @@
 """splt.py: latent enumeration, robust choice, Bernoulli KL and loss by hand; masks; cached planning; smoke runs."""
 
+import csv
 import dataclasses
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
 import splt
@@ -246,8 +249,17 @@ def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
                                                       args)
     assert np.array_equal(p1(obs), p2(obs))
     assert not torch.allclose(model.action_head[1].weight, fresh.action_head[1].weight)
-    resumed = splt.main(_tiny_args(tmp_path, train_steps=30, resume=str(tmp_path / "run" / "checkpoint.pt")))
+    run = tmp_path / "run"
+    shutil.copy(run / "checkpoint.pt", tmp_path / "at_20.pt")
+    resumed = splt.main(_tiny_args(tmp_path, train_steps=30, resume=str(run / "checkpoint.pt")))
     assert resumed["step"] == 30
+    shutil.copy(tmp_path / "at_20.pt", run / "checkpoint.pt")  # as if it had crashed after logging step 30
+    splt.main(_tiny_args(tmp_path, train_steps=30, resume=str(run / "checkpoint.pt")))
+    steps = [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
+    assert steps == sorted(steps) and steps.count(30) == steps.count(20) >= 1  # step 30 logged once
+    events = EventAccumulator(str(run)).Reload()  # TensorBoard: the crashed run's step 30 hidden
+    assert [e.step for e in events.Scalars("losses/loss")] == [10, 20, 30]
+    assert [e.step for e in events.Scalars("charts/eval_return")] == [20, 30]
 
 
 def test_main_reads_a_d4rl_file_and_evaluates_without_it(tmp_path, capsys, monkeypatch):
