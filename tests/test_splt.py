@@ -262,6 +262,23 @@ def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
     assert [e.step for e in events.Scalars("charts/eval_return")] == [20, 30]
 
 
+def test_a_resumed_run_logs_the_losses_of_the_run_that_went_straight_on(tmp_path, monkeypatch):
+    saved, save = [], splt.save_checkpoint
+
+    def keep(path, *args):  # a copy of each checkpoint: step 40's replaces step 20's
+        save(path, *args)
+        saved.append(shutil.copy(path, f"{path}.{len(saved)}"))
+
+    monkeypatch.setattr(splt, "save_checkpoint", keep)
+    splt.main(_tiny_args(tmp_path, train_steps=40, checkpoint_every=20, log_every=10, eval_episodes=1))
+    monkeypatch.undo()
+    splt.main(_tiny_args(tmp_path, train_steps=40, log_every=10, eval_episodes=1, resume=saved[0],
+                         run_dir=str(tmp_path / "resumed")))
+    losses = [[(r["step"], r["loss"]) for r in csv.DictReader(open(tmp_path / run / "metrics.csv")) if r["loss"]]
+              for run in ("run", "resumed")]
+    assert losses[1] == losses[0][2:] and [s for s, _ in losses[1]] == ["30", "40"]  # the random states restored
+
+
 def test_main_reads_a_d4rl_file_and_evaluates_without_it(tmp_path, capsys, monkeypatch):
     path = str(tmp_path / "cars.npz")
     envs.save_dataset(path, envs.car_following_dataset(500, seed=1))

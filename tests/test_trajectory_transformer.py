@@ -325,6 +325,24 @@ def test_main_smoke_runs_plan_valid_actions(tmp_path, kw):
     assert np.isfinite(out["loss"]) and np.isfinite(out["eval_return"])
 
 
+def test_a_resumed_run_logs_the_losses_of_the_run_that_went_straight_on(tmp_path, monkeypatch):
+    saved, save = [], tt.save_checkpoint
+
+    def keep(path, *args):  # a copy of each checkpoint: step 40's replaces step 20's
+        save(path, *args)
+        saved.append(shutil.copy(path, f"{path}.{len(saved)}"))
+
+    monkeypatch.setattr(tt, "save_checkpoint", keep)
+    tt.main(_tiny_args(tmp_path, task="offline_rl", train_steps=40, checkpoint_every=20, log_every=10, eval_episodes=1,
+                       dropout=0.1))  # dropout: torch's generator matters too
+    monkeypatch.undo()
+    tt.main(_tiny_args(tmp_path, task="offline_rl", train_steps=40, log_every=10, eval_episodes=1, resume=saved[0],
+                       dropout=0.1, run_dir=str(tmp_path / "resumed")))
+    losses = [[(r["step"], r["loss"]) for r in csv.DictReader(open(tmp_path / run / "metrics.csv")) if r["loss"]]
+              for run in ("run", "resumed")]
+    assert losses[1] == losses[0][2:] and [s for s, _ in losses[1]] == ["30", "40"]  # the random states restored
+
+
 def test_checkpoint_round_trip_and_resume(tmp_path):
     args = _tiny_args(tmp_path, task="offline_rl", eval_episodes=1)
     tt.main(args)

@@ -1,6 +1,6 @@
 """Plant plausible bugs, one at a time, and check that the grading tests catch each.
 
-    python tools/mutants.py                 # every bug in MUTANTS (one thread: 17 min; two halves side by side: 10)
+    python tools/mutants.py                 # every bug in MUTANTS (one thread: 19 min; two halves side by side: 10)
     python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
     python tools/mutants.py --list          # the bugs, without running anything
 
@@ -320,6 +320,10 @@ MUTANTS = [
      "pol, wor = rows % R // W, rows % W", "test_splt.py", "every episode's candidates read the first episode's context"),
     ("splt-batch-history-kept", "splt.py", "planner.history = [(o[rows], a[rows]) for o, a in planner.history]",
      "pass", "test_splt.py", "an ended episode's rows stay in the planner's history"),
+    ("tt-resume-fresh-generator", "trajectory_transformer.py", 'torch.set_rng_state(state["rng"]["torch"])', "pass",
+     "test_trajectory_transformer.py", "a resumed run's dropout ignores the checkpoint's torch generator"),
+    ("splt-resume-fresh-optimiser", "splt.py", 'opt.load_state_dict(state["opt"])', "pass", "test_splt.py",
+     "a resumed run starts AdamW's moments afresh"),
 ]
 
 
