@@ -10,7 +10,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import dreamer
 import envs
@@ -339,7 +338,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     dreamer.main(_tiny_main_args(tmp_path, total_steps=320, resume=str(run / "checkpoint.pt")))
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert [int(r["step"]) for r in rows] == [80, 160, 240, 320] and rows[-1]["eval_return"]  # step 320 once
-    events = EventAccumulator(str(run))  # TensorBoard: the crashed run's step 320 hidden, the new one kept
+    tb = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")  # optional, as in the script
+    events = tb.EventAccumulator(str(run))  # TensorBoard: the crashed run's step 320 hidden, the new one kept
     assert [e.step for e in events.Reload().Scalars("losses/model_loss")] == [160, 240, 320]  # none before 100
 
 

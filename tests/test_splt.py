@@ -9,7 +9,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
 import splt
@@ -257,7 +256,8 @@ def test_main_smoke_run_is_deterministic_and_checkpoints_reload(tmp_path):
     splt.main(_tiny_args(tmp_path, train_steps=30, resume=str(run / "checkpoint.pt")))
     steps = [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
     assert steps == sorted(steps) and steps.count(30) == steps.count(20) >= 1  # step 30 logged once
-    events = EventAccumulator(str(run)).Reload()  # TensorBoard: the crashed run's step 30 hidden
+    tb = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")  # optional, as in the script
+    events = tb.EventAccumulator(str(run)).Reload()  # TensorBoard: the crashed run's step 30 hidden
     assert [e.step for e in events.Scalars("losses/loss")] == [10, 20, 30]
     assert [e.step for e in events.Scalars("charts/eval_return")] == [20, 30]
 

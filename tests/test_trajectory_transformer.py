@@ -9,7 +9,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
 import trajectory_transformer as tt
@@ -363,7 +362,8 @@ def test_checkpoint_round_trip_and_resume(tmp_path):
     tt.main(_tiny_args(tmp_path, train_steps=60, resume=path))
     steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "run" / "metrics.csv"))]
     assert steps == sorted(steps) and steps.count(60) == 2 and steps.count(40) == 2  # a training and an eval row each
-    events = EventAccumulator(str(tmp_path / "run")).Reload()  # TensorBoard: the crashed run's step 60 hidden
+    tb = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")  # optional, as in the script
+    events = tb.EventAccumulator(str(tmp_path / "run")).Reload()  # TensorBoard: the crashed run's step 60 hidden
     assert [e.step for e in events.Scalars("losses/train")] == [20, 40, 60]
     assert [e.step for e in events.Scalars("charts/eval_return")] == [40, 60]
 
