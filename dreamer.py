@@ -760,6 +760,8 @@ def check_resume(args):
         saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(set(saved) == set(dataclasses.asdict(args)), f"--resume: {args.resume} is not a "
+            f"{os.path.basename(__file__)} checkpoint (another script's, or another version's)")
     require(args.eval_only or "opts" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser or replay to go on from; evaluate it with --eval-only")
     now, free = dataclasses.asdict(args), RESUMABLE
@@ -769,8 +771,8 @@ def check_resume(args):
     vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
     require(args.eval_only or state["counters"]["step"] < args.total_steps,
             f"--total-steps {args.total_steps}: {args.resume} is at step {state['counters']['step']} already")
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
+    differ = [f"{flag(k)} {saved[k]} (now {v})"
+              for k, v in now.items() if k not in free and saved[k] != v]
     require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 

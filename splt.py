@@ -715,6 +715,7 @@ def validate(args):
         if args.env_id:
             check_fit(data, args.env_id)
 
+
 def check_fit(data, env_id):
     """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""
     env = envs.make_env(env_id)
@@ -744,6 +745,8 @@ def check_resume(args):
         saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(set(saved) == set(dataclasses.asdict(args)), f"--resume: {args.resume} is not a "
+            f"{os.path.basename(__file__)} checkpoint (another script's, or another version's)")
     require(args.eval_only or "opt" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser state to go on from; evaluate it with --eval-only")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
@@ -754,8 +757,8 @@ def check_resume(args):
     vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
     require(args.eval_only or state["step"] < args.train_steps,
             f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
+    differ = [f"{flag(k)} {saved[k]} (now {v})"
+              for k, v in now.items() if k not in free and saved[k] != v]
     require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
 
 

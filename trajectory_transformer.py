@@ -775,6 +775,7 @@ def validate(args):
     require((args.context + args.horizon) * D <= args.max_tokens, f"--context + --horizon = "
             f"{args.context + args.horizon} transitions of {D} tokens exceed --max-tokens {args.max_tokens}")
 
+
 def check_fit(data, env_id):
     """Raise ValueError unless the dataset's observations and actions fit env `env_id`'s spaces."""
     obs, name = (env_dims(env_id)[0],), f"--env-id {env_id}"
@@ -804,6 +805,8 @@ def check_resume(args):
         saved = state["args"]
     except Exception as e:  # truncated, foreign, not a checkpoint: one clear error, not torch's
         raise ValueError(f"--resume: {args.resume} is not a readable checkpoint ({type(e).__name__})") from None
+    require(set(saved) == set(dataclasses.asdict(args)), f"--resume: {args.resume} is not a "
+            f"{os.path.basename(__file__)} checkpoint (another script's, or another version's)")
     require(args.eval_only or "opt" in state, f"--resume: {args.resume} holds weights only: "
             "no optimiser state to go on from; evaluate it with --eval-only")
     now, free = dataclasses.asdict(args), RESUMABLE + (PLANNING if args.eval_only else ())
@@ -814,8 +817,8 @@ def check_resume(args):
     vars(args).update(now)  # every setting not given and not this run's own is the checkpoint's
     require(args.eval_only or state["step"] < args.train_steps,
             f"--train-steps {args.train_steps}: {args.resume} is at step {state['step']} already")
-    differ = [f"{flag(k)} {saved.get(k, '(missing)')} (now {v})"
-              for k, v in now.items() if k not in free and saved.get(k) != v]
+    differ = [f"{flag(k)} {saved[k]} (now {v})"
+              for k, v in now.items() if k not in free and saved[k] != v]
     require(not differ, f"--resume: {args.resume} was trained with other settings: {', '.join(differ)}")
     if args.eval_only and args.context + args.horizon > saved["context"] + saved["horizon"]:
         raise ValueError(f"--context + --horizon ({args.context + args.horizon}) must fit in the "

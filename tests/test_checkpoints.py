@@ -65,6 +65,18 @@ def test_training_on_from_a_weights_only_checkpoint_is_refused_in_one_line(name,
     assert "holds weights only" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
+@pytest.mark.parametrize("module", [dreamer, transdreamer, trajectory_transformer, splt])
+def test_another_scripts_checkpoint_is_refused_as_such_in_one_line(module, capsys):
+    others = {owner: name for name, (owner, _) in CHECKPOINTS.items() if owner is not module}  # one file each
+    for name in others.values():
+        for eval_only in ([], ["--eval-only"]):  # said first: not "holds weights only", not a list of flags
+            with pytest.raises(SystemExit):
+                module.parse_args(["--resume", os.path.join(ROOT, "checkpoints", name), *eval_only])
+            last = capsys.readouterr().err.strip().splitlines()[-1]
+            said = f"{name} is not a {module.__name__}.py checkpoint (another script's, or another version's)"
+            assert last.endswith(said), last
+
+
 @pytest.mark.parametrize("module,budget", [(dreamer, "total_steps"), (transdreamer, "total_steps"),
                                            (trajectory_transformer, "train_steps"), (splt, "train_steps")])
 def test_resuming_a_run_that_has_used_its_budget_is_refused_in_one_line(module, budget, tmp_path):
