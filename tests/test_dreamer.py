@@ -276,6 +276,68 @@ def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
     expected = np.random.default_rng(0).integers(0, 1000 - 16 + 1, 8)  # the draw without the option
     np.testing.assert_array_equal(uniform["obs"][:, 0, 0].numpy(), expected)
 
+    around = replay.sample(400, 16, np.random.default_rng(1), "cpu", reward_share=1.0)["obs"][:, 0, 0].numpy()
+    offsets = np.where(around <= 100, 100 - around, 700 - around)  # where the paying row sits in its window
+    assert set(offsets.tolist()) == set(range(16))  # anywhere: each of the 16 places (uniform, 400 windows)
+
+
+def test_a_zero_output_gives_the_continuous_actor_mean_0_and_std_1():
+    actor = dreamer.Actor(6, 2, 16, discrete=False)
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.zero_()
+    normal = actor.dist(torch.randn(3, 6)).base_dist.base_dist  # under the tanh
+    # mean 5 tanh(0 / 5) = 0; std softplus(0 + 0.5413) + 1e-4 = ln(1 + e^0.5413) + 1e-4, and e^0.5413 = 1.7183 = e - 1
+    assert math.log(1 + math.exp(0.5413)) == pytest.approx(1.0, abs=1e-4)
+    torch.testing.assert_close(normal.loc, torch.zeros(3, 2))
+    torch.testing.assert_close(normal.scale, torch.full((3, 2), math.log(1 + math.exp(0.5413)) + 1e-4))
+
+
+def test_acting_samples_while_exploring_and_takes_the_mode_otherwise():
+    agent, batch = _agent_and_batch()
+    with torch.no_grad():  # a uniform policy: every action equally likely, the mode is action 0 (the first argmax)
+        agent.actor.net[-1].weight.zero_()
+        agent.actor.net[-1].bias.zero_()
+    torch.manual_seed(0)
+    chosen = {}
+    for explore in (False, True):
+        state, chosen[explore] = agent.initial_state("cpu"), set()
+        for t in range(40):
+            action, state = agent.act(batch["obs"][:1, t % batch["obs"].shape[1]], state, explore)
+            chosen[explore].add(int(action.argmax()))
+    assert chosen == {False: {0}, True: {0, 1, 2, 3}}
+
+
+class GoalSeeker:
+    """A stand-in agent that walks FourRooms-v0's shortest paths: every episode ends on its goal."""
+
+    def __init__(self):
+        self.rooms, self.dist = envs.FourRooms(), {}
+
+    def initial_state(self, device, n=1):
+        return None
+
+    def act(self, obs, state, explore):
+        actions = []
+        for row, col, *goal in obs.numpy().astype(int):
+            dist = self.dist.setdefault(tuple(goal), self.rooms.distances_to(tuple(goal)))
+            actions.append(int(np.argmin([dist[row + dr, col + dc] % 10**6 for dr, dc in envs.MOVES])))  # wall: -1
+        return torch.eye(4)[actions], state
+
+
+def test_evaluation_reads_each_episodes_success_at_its_end():
+    # 5 episodes, each reaching its goal: return 1 and success 1 (success read at every step would average below 1)
+    assert dreamer.evaluate(GoalSeeker(), [envs.make_env("FourRooms-v0") for _ in range(2)], 5, "cpu", 0) == (1.0, 1.0)
+
+
+def test_every_optimiser_step_clips_the_gradient_norm_at_100():
+    agent = dreamer.Dreamer((4,), 2, True, dreamer.Args(**TINY))
+    for scale, clipped in ((1e6, True), (1e-6, False)):  # every gradient entry is `scale`: norm scale * sqrt(N)
+        agent._step("critic", scale * sum(p.sum() for p in agent.critic.parameters()), agent.critic)
+        grads = torch.cat([p.grad.flatten() for p in agent.critic.parameters()])
+        expected = 100.0 if clipped else scale * math.sqrt(len(grads))  # DreamerV2's clip; below it untouched
+        assert math.isclose(grads.norm().item(), expected, rel_tol=1e-4)
+
 
 def _tiny_main_args(tmp_path, env_id="HiddenOrderBalls-v0", **kw):
     values = dict(TINY, env_id=env_id, total_steps=240, prefill=100, pretrain=2, train_every=10, eval_every=240,
@@ -293,6 +355,9 @@ def test_main_smoke_run_is_finite_and_seeded(tmp_path, env_id):
     assert out["model_loss"] == again["model_loss"] and out["actor_loss"] == again["actor_loss"]  # same seed
     rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
     assert [int(r["step"]) for r in rows] == [80, 160, 240]
+    # step 100 is the first multiple of --train-every with --prefill 100 rows: its 2 pretrain updates, then one
+    # every 10 steps from 110 to 240
+    assert out["updates"] == 2 + 14
     # no episode of either env terminates within 240 steps here: HiddenOrderBalls' 100-step episodes end by
     # truncation, Pendulum's 200 likewise, so every row of the replay continues (a time limit is not an end)
     replay = torch.load(os.path.join(out["run_dir"], "checkpoint.pt"), weights_only=True)["replay"]

@@ -6,6 +6,7 @@ import math
 import os
 import shutil
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -145,6 +146,9 @@ def test_encoders_ignore_padding():
     other = obs_n.clone()
     other[:, 3:] = 42.0  # garbage past the end
     for a, b in zip(model.encode(obs_n, act_n, valid), model.encode(other, act_n, valid)):
+        torch.testing.assert_close(a, b)
+    # and the latents are those of the 3 valid steps alone: padding enters neither attention nor the mean
+    for a, b in zip(model.encode(obs_n, act_n, valid), model.encode(obs_n[:, :3], act_n[:, :3], valid[:, :3])):
         torch.testing.assert_close(a, b)
 
 
@@ -330,6 +334,45 @@ def test_bad_inputs_end_in_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exit_info.value.code != 0 and flag in err.splitlines()[-1]
         assert "Traceback" not in err and "weights_only" not in err  # never torch's unsafe advice
+
+
+def test_evaluation_runs_the_planners_protocol():
+    # a stand-in planner, the IDM driver, on 6 episodes: the returns and crashes of envs.car_following_protocol
+    # (episode i seeded with i, its lead stops iff i is even)
+    class Driver:
+        history = []
+
+        def reset(self):
+            self.history = []
+
+        def __call__(self, obs, steps_left=None):
+            return np.stack([envs.idm_action(o, 0.4) for o in obs])
+
+    returns, crashed, _ = splt.evaluate(Driver(), "CarFollowing-v0", 6, batch=4)
+    expected, expected_crashed = envs.car_following_protocol(lambda o: envs.idm_action(o, 0.4), 6)
+    np.testing.assert_allclose(returns, expected, rtol=1e-6)
+    assert crashed == expected_crashed and len(set(np.round(expected, 3))) == 6
+
+
+def test_the_planners_actions_stay_inside_the_action_space():
+    model, _, args = _model()
+    obs = np.array([[0.0, 10.0, 15.0, 9.0], [30.0, 8.0, 38.0, 5.0], [50.0, 2.0, 56.0, 0.0]], np.float32)
+    free = splt.Planner(model, args)(obs)  # no space: the decoder's own actions
+    narrow = splt.Planner(model, args, gym.spaces.Box(-0.01, 0.01, (1,)))(obs)
+    assert np.abs(free).max() > 0.01  # the control: some action outside the narrow space
+    np.testing.assert_allclose(narrow, np.clip(free, -0.01, 0.01), atol=1e-6)
+
+
+def test_weight_decay_falls_on_the_linear_layers_matrices_only():
+    model, _, _ = _model()
+    decay, rest = splt.make_optimizer(model, splt.Args(weight_decay=0.1)).param_groups
+    names = {id(p): n for n, p in model.named_parameters()}
+    decayed, kept = [names[id(p)] for p in decay["params"]], [names[id(p)] for p in rest["params"]]
+    # per transformer of 1 block: the state and action embeddings, qkv, proj and the MLP's two; then both latents'
+    # logits and combining layers, the action head and the world head: 4 * (2 + 4) + 6 = 30 matrices
+    assert len(decayed) == 30 and all(n.endswith(".weight") and "ln" not in n for n in decayed)
+    assert {"world_bits", "policy_bits", "world_enc.pos", "world_dec.blocks.0.ln_1.weight"} <= set(kept)
+    assert (decay["weight_decay"], rest["weight_decay"]) == (0.1, 0.0)
 
 
 def test_plan_score_by_hand():

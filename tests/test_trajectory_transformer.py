@@ -171,6 +171,33 @@ def test_cached_plan_equals_recomputation():
     assert plans[0] == plans[1]
 
 
+def test_a_plan_keeps_the_best_scoring_beams():
+    # horizon 1: 4 sampled candidates; keeping the best 2 (beam 2, 2 samples each) then taking the best must give
+    # what keeping all 4 (beam 4, 1 sample) gives, the same 4 candidates drawn from one seed
+    (planner, _), context, _ = _planner_pair("offline_rl")
+    states, plans = np.random.default_rng(2).normal(size=(6, 1, planner.obs_dim)), {}
+    for beam, expand in ((2, 2), (4, 1)):  # no top-p cut: the candidates differ
+        planner.args = dataclasses.replace(planner.args, beam_width=beam, n_expand=expand, cdf_act=0.0)
+        torch.manual_seed(1)
+        plans[beam] = [planner.plan([context], obs, horizon=1).tolist() for obs in states]
+    assert plans[2] == plans[4] and len({str(p) for p in plans[4]}) > 1  # and the plans differ between states
+
+
+def test_evaluation_runs_the_planners_protocol_and_reports_each_episodes_success(monkeypatch):
+    # a stand-in plan, the IDM driver's action as its bin, on 6 episodes: the returns and crashes that
+    # envs.car_following_protocol (episode i seeded with i, its lead stops iff i is even) gives for those actions
+    data = tt.envs.car_following_dataset(1000, seed=0)
+    disc = tt.Discretizer.fit(np.concatenate(tt.episode_transitions(data, 0.99, 0.0)[0]), 16)
+    args = tt.Args(**{**TINY, "n_bins": 16, "eval_episodes": 6})
+    planner = tt.Planner(tt.GPT(7, 16, 10 * 7, args.n_layer, args.n_head, args.n_embd, 0.0), disc, args, 4, 1, "cpu")
+    idm = lambda o: disc.encode(tt.envs.idm_action(o, 0.4), dims=[4])
+    monkeypatch.setattr(planner, "plan", lambda context, state, horizon=None: np.stack([idm(s) for s in state]))
+    returns, successes, _ = tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4)
+    expected, crashed = tt.envs.car_following_protocol(lambda o: disc.decode(idm(o), dims=[4]).astype(np.float32), 6)
+    np.testing.assert_allclose(returns, expected, rtol=1e-6)
+    assert successes == [float(not c) for c in crashed] and len(set(np.round(expected, 3))) == 6
+
+
 def test_cached_trajectory_beam_equals_recomputation():
     (cached, recompute), context, obs = _planner_pair("imitation")
     assert cached.imitate([context], obs[None]).tolist() == recompute.imitate([context], obs[None]).tolist()
@@ -464,6 +491,35 @@ def test_goal_cells_share_the_state_bins_and_stay_out_of_the_other_fits():
     data = np.array([[0.0, 0.0, 5.0], [1.0, 1.0, 6.0]])
     disc = tt.Discretizer.fit(data, 4, "uniform", extra=np.array([[3.0, 2.0]]))
     np.testing.assert_allclose(disc.edges, [np.linspace(0, 3, 5), np.linspace(0, 2, 5), np.linspace(5, 6, 5)])
+
+
+def test_hindsight_goals_are_where_each_episode_ends_and_leave_the_state():
+    obs = np.array([[1, 1, 9, 9], [1, 2, 9, 9], [5, 5, 9, 9]], np.float32)  # agent row, col; goal row, col
+    data = dict(observations=obs, actions=np.array([3, 3, 3]), rewards=np.zeros(3, np.float32),
+                next_observations=obs + [0, 1, 0, 0], terminals=np.zeros(3, bool), timeouts=np.array([0, 1, 1], bool))
+    episodes, goals = tt.episode_transitions(data, 0.99, 0.0, goal_dims=(2, 3))
+    np.testing.assert_array_equal(goals, [[1, 3], [5, 6]])  # the agent's cell after each episode's last step
+    np.testing.assert_array_equal(episodes[0], [[1, 1, 3, 0, 0], [1, 2, 3, 0, 0]])  # s less the goal, a, r, V
+
+
+def test_weight_decay_falls_on_the_matrices_only():
+    model = tt.GPT(5, 7, 30, n_layer=1, n_head=2, n_embd=8, dropout=0.0, goal_dim=2)
+    decay, rest = tt.make_optimizer(model, tt.Args(weight_decay=0.1)).param_groups
+    linear = [m.weight for m in model.modules() if isinstance(m, torch.nn.Linear)]
+    assert {id(p) for p in decay["params"]} == {id(p) for p in linear + [model.head]}  # minGPT's rule
+    assert (decay["weight_decay"], rest["weight_decay"]) == (0.1, 0.0)  # embeddings, positions, norms, biases
+
+
+def test_the_planner_sees_the_last_context_transitions(monkeypatch):
+    data = tt.envs.car_following_dataset(1000, seed=0)
+    disc = tt.Discretizer.fit(np.concatenate(tt.episode_transitions(data, 0.99, 0.0)[0]), 16)
+    args = tt.Args(**{**TINY, "horizon": 2, "context": 2, "n_bins": 16, "eval_episodes": 2, "task": "imitation"})
+    planner = tt.Planner(tt.GPT(7, 16, 4 * 7, args.n_layer, args.n_head, args.n_embd, 0.0), disc, args, 4, 1, "cpu")
+    seen = []
+    monkeypatch.setattr(planner, "imitate", lambda context, state, goals=None, horizon=None: (
+        seen.append([len(c) for c in context]) or np.zeros((len(state), 1), np.int64)))
+    tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4)
+    assert seen[:3] == [[0, 0], [1, 1], [2, 2]] and all(s == [2, 2] for s in seen[2:])  # min(t, --context)
 
 
 def test_token_weights_put_the_action_weight_on_actions_only():

@@ -1,6 +1,6 @@
 """Plant plausible bugs, one at a time, and check that the grading tests catch each.
 
-    python tools/mutants.py                 # every bug in MUTANTS (one thread: 19 min; two halves side by side: 10)
+    python tools/mutants.py                 # every bug in MUTANTS (two halves side by side, one thread each: 9 min)
     python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
     python tools/mutants.py --list          # the bugs, without running anything
 
@@ -324,6 +324,47 @@ MUTANTS = [
      "test_trajectory_transformer.py", "a resumed run's dropout ignores the checkpoint's torch generator"),
     ("splt-resume-fresh-optimiser", "splt.py", 'opt.load_state_dict(state["opt"])', "pass", "test_splt.py",
      "a resumed run starts AdamW's moments afresh"),
+    ("dr-no-grad-clip", "dreamer.py", "nn.utils.clip_grad_norm_(module.parameters(), 100.0)", "pass", "test_dreamer.py",
+     "optimiser steps without the gradient clip at norm 100"),
+    ("dr-reward-window-at-start", "dreamer.py", "rows = rng.choice(paying, n) - rng.integers(0, seq_len, n)",
+     "rows = rng.choice(paying, n) - 0 * rng.integers(0, seq_len, n)", "test_dreamer.py",
+     "reward windows always start at their paying row"),
+    ("tt-goal-before-last-step", "trajectory_transformer.py", 'goals.append(ep["next_observations"][-1][keep]',
+     'goals.append(ep["observations"][-1][keep]', "test_trajectory_transformer.py",
+     "the hindsight goal is the cell before the episode's last step"),
+    ("tt-decay-on-embeddings", "trajectory_transformer.py", 'p.dim() == 2 and "tok" not in n]', "p.dim() == 2]",
+     "test_trajectory_transformer.py", "weight decay on the token embeddings too"),
+    ("tt-context-one-short", "trajectory_transformer.py", "context = [contexts[k][-args.context:] for k in live]",
+     "context = [contexts[k][-args.context + 1:] if args.context > 1 else [] for k in live]",
+     "test_trajectory_transformer.py", "the planner sees one real transition fewer than --context"),
+    ("splt-encoder-mean-over-padding", "splt.py", "/ w.sum(1).clamp(min=1)))", "/ w.shape[1]))", "test_splt.py",
+     "the encoders' mean divides by the padded window's length"),
+    ("dr-actor-std-init", "dreamer.py", "F.softplus(std + 0.5413) + 1e-4", "F.softplus(std) + 1e-4", "test_dreamer.py",
+     "the continuous actor starts at std 0.69, not 1"),
+    ("dr-pretrain-plus-one", "dreamer.py", "range(args.pretrain if agent.updates == 0 else 1)",
+     "range(args.pretrain + 1 if agent.updates == 0 else 1)", "test_dreamer.py", "one pretrain update too many"),
+    ("dr-success-every-step", "dreamer.py", 'successes += [float(info.get("success", np.nan))] if done[i] else []',
+     'successes += [float(info.get("success", np.nan))]', "test_dreamer.py",
+     "evaluation averages success over steps, not episodes"),
+    ("td-explore-swapped", "transdreamer.py", "self.actor.dist(feat).sample() if explore else self.actor.mode(feat)",
+     "self.actor.mode(feat) if explore else self.actor.dist(feat).sample()", "test_transdreamer.py",
+     "acting takes the mode while exploring and samples in evaluation"),
+    ("tt-beam-keeps-worst", "trajectory_transformer.py", "scores.topk(args.beam_width, 0).indices",
+     "scores.topk(args.beam_width, 0, largest=False).indices", "test_trajectory_transformer.py",
+     "the plan keeps the worst-scoring beams"),
+    ("tt-protocol-lead-odd", "trajectory_transformer.py", '"lead_stops": i % 2 == 0}) if car',
+     '"lead_stops": i % 2 == 1}) if car', "test_trajectory_transformer.py",
+     "evaluation's lead stops on odd episodes"),
+    ("tt-success-never-read", "trajectory_transformer.py", 'success[k] = float(info.get("success", np.nan))',
+     "success[k] = float(np.nan)", "test_trajectory_transformer.py", "evaluation never reads the env's success"),
+    ("splt-protocol-lead-odd", "splt.py", '"lead_stops": i % 2 == 0}) if car', '"lead_stops": i % 2 == 1}) if car',
+     "test_splt.py", "evaluation's lead stops on odd episodes"),
+    ("splt-decay-on-every-matrix", "splt.py", "decay = [m.weight for m in model.modules() if isinstance(m, nn.Linear)]",
+     "decay = [p for p in model.parameters() if p.dim() >= 2]", "test_splt.py",
+     "weight decay on positions and latent embeddings too"),
+    ("splt-action-unclamped", "splt.py", "action = action.clamp(torch.as_tensor(self.space.low",
+     "action = action.clamp(-1e9 + 0 * torch.as_tensor(self.space.low", "test_splt.py",
+     "planned actions not clipped to the action space"),
 ]
 
 
