@@ -85,6 +85,18 @@ def test_the_handout_gives_each_answer_s_size_as_make_assignment_counts_it():
         name: ma.answer_size(script, functions) for name, (script, functions, _, _) in ma.ASSIGNMENTS.items()}
 
 
+def test_the_handout_gives_each_grading_commands_number_of_tests():
+    text = open(os.path.join(ROOT, "docs", "assignments.md")).read()
+    commands = re.findall(r"^Grade: `python -m pytest (\S+) -k \"(.+)\"`", text, re.M)  # in the page's order
+    said = re.search(r"each grading command runs (.*?) tests in", " ".join(text.split())).group(1)  # "21, 17, ..."
+    collected = []
+    for test_file, expression in commands:
+        done = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-o", "addopts=", test_file,
+                               "-k", expression], cwd=ROOT, capture_output=True, text=True, env=NO_PLUGINS)
+        collected.append(re.search(r"(\d+)/\d+ tests collected", done.stdout).group(1))
+    assert len(commands) == len(ma.ASSIGNMENTS) and re.findall(r"\d+", said) == collected
+
+
 def test_every_planted_bug_still_finds_its_line():
     # tools/mutants.py applies each bug as a substitution of text that must occur exactly once in its module
     for name, module, old, new, test_file, _ in mutants.MUTANTS:
