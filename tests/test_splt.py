@@ -375,6 +375,20 @@ def test_weight_decay_falls_on_the_linear_layers_matrices_only():
     assert (decay["weight_decay"], rest["weight_decay"]) == (0.1, 0.0)
 
 
+def test_dataset_statistics_by_hand():
+    # two episodes of states [1, 5] and [3, 5]: mean [2, 5], std [1, 0] + 1e-6 (a constant column divides by 1e-6,
+    # not by 0); the rest likewise, pooled over the episodes' steps
+    one = {"obs": np.array([[1.0, 5.0]]), "act": np.array([[0.5]]), "diff": np.array([[2.0, 0.0]]),
+           "reward": np.array([1.0]), "value": np.array([4.0])}
+    two = {"obs": np.array([[3.0, 5.0]]), "act": np.array([[-0.5]]), "diff": np.array([[0.0, 0.0]]),
+           "reward": np.array([3.0]), "value": np.array([0.0])}
+    stats = splt.dataset_stats([one, two])
+    np.testing.assert_allclose(stats["obs_mean"], [2.0, 5.0])
+    np.testing.assert_allclose(stats["obs_std"], [1.0 + 1e-6, 1e-6], rtol=1e-9, atol=0)
+    np.testing.assert_allclose([stats["act_std"][0], stats["diff_std"][0], stats["reward_std"], stats["value_std"]],
+                               [0.5 + 1e-6, 1.0 + 1e-6, 1.0 + 1e-6, 2.0 + 1e-6], rtol=1e-9, atol=0)
+
+
 def test_plan_score_by_hand():
     # rewards r_0, r_1 and the return-to-go V_1 after r_1, gamma 0.5: 1 + 0.5 * 2 + 0.25 * 8 = 4 and -1 + 0 + 0.25 * 4
     rewards = torch.tensor([[1.0, 2.0, 8.0], [-1.0, 0.0, 4.0]])

@@ -198,6 +198,20 @@ def test_evaluation_runs_the_planners_protocol_and_reports_each_episodes_success
     assert successes == [float(not c) for c in crashed] and len(set(np.round(expected, 3))) == 6
 
 
+def test_sampled_actions_keep_only_the_bins_above_the_cut():
+    # a cut of 0.999 leaves each action token's likeliest bin alone: every draw is the greedy action, which a beam of
+    # one also finds; with no cut the draws differ
+    (planner, _), context, obs = _planner_pair("imitation")
+    greedy = dataclasses.replace(planner.args, decode="beam", beam_width=1)
+    draws = {}
+    for cut in (0.999, 0.0):
+        planner.args = dataclasses.replace(greedy, decode="sample", cdf_act=cut)
+        torch.manual_seed(0)
+        draws[cut] = {str(planner.imitate([context], obs[None]).tolist()) for _ in range(20)}
+    planner.args = greedy
+    assert draws[0.999] == {str(planner.imitate([context], obs[None]).tolist())} and len(draws[0.0]) > 1
+
+
 def test_cached_trajectory_beam_equals_recomputation():
     (cached, recompute), context, obs = _planner_pair("imitation")
     assert cached.imitate([context], obs[None]).tolist() == recompute.imitate([context], obs[None]).tolist()

@@ -368,6 +368,33 @@ def test_evaluation_reads_each_episodes_success_at_its_end():
     assert td.evaluate(GoalSeeker(), [envs.make_env("FourRooms-v0") for _ in range(2)], 5, "cpu", 0) == (1.0, 1.0)
 
 
+def test_the_reward_and_continuation_nlls_by_hand():
+    # heads that say reward 1 and continuation logit 0, on a window of zero rewards: the unit-variance Gaussian NLL
+    # 0.5 (1 - 0)^2 = 0.5 per step, and the Bernoulli NLL -log sigmoid(0) = ln 2 whether a step continues or not
+    agent, batch = _agent_and_batch()
+    with torch.no_grad():
+        for p in [*agent.wm.reward.parameters(), *agent.wm.cont.parameters()]:
+            p.zero_()
+        agent.wm.reward[-1].bias.fill_(1.0)
+    _, metrics, _ = agent.world_model_loss(dict(batch, reward=torch.zeros_like(batch["reward"])))
+    assert metrics["reward_loss"] == pytest.approx(0.5, rel=1e-6)
+    assert metrics["cont_loss"] == pytest.approx(math.log(2), rel=1e-6)
+
+
+def test_each_log_row_holds_the_episodes_and_evaluation_since_the_row_before(tmp_path):
+    # CartPole-v1's short episodes, a row every 40 steps, an evaluation every 80: a row's train_return is the mean of
+    # the episodes that ended since the row before (TensorBoard logs each one), and only rows at an evaluation hold one
+    out = td.main(_tiny_main_args(tmp_path, "CartPole-v1", log_every=40, eval_every=80, eval_episodes=1))
+    rows = list(csv.DictReader(open(os.path.join(out["run_dir"], "metrics.csv"))))
+    tb = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")  # optional, as in the script
+    episodes = tb.EventAccumulator(out["run_dir"]).Reload().Scalars("charts/episodic_return")
+    assert [int(r["step"]) for r in rows] == [40, 80, 120, 160, 200, 240] and len(episodes) > 6
+    for before, row in zip([0, 40, 80, 120, 160, 200], rows):
+        ended = [e.value for e in episodes if before < e.step <= int(row["step"])]
+        assert (float(row["train_return"]) == pytest.approx(np.mean(ended))) if ended else row["train_return"] == ""
+    assert [bool(r["eval_return"]) for r in rows] == [False, True, False, True, False, True]
+
+
 def test_every_optimiser_step_clips_the_gradient_norm_at_100():
     agent = td.TransDreamer((4,), 2, True, td.Args(**TINY))
     for scale, clipped in ((1e6, True), (1e-6, False)):  # every gradient entry is `scale`: norm scale * sqrt(N)

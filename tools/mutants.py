@@ -1,6 +1,6 @@
 """Plant plausible bugs, one at a time, and check that the grading tests catch each.
 
-    python tools/mutants.py                 # every bug in MUTANTS (two halves side by side, one thread each: 9 min)
+    python tools/mutants.py                 # every bug in MUTANTS (two halves side by side, one thread each: 13 min)
     python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
     python tools/mutants.py --list          # the bugs, without running anything
 
@@ -365,6 +365,22 @@ MUTANTS = [
     ("splt-action-unclamped", "splt.py", "action = action.clamp(torch.as_tensor(self.space.low",
      "action = action.clamp(-1e9 + 0 * torch.as_tensor(self.space.low", "test_splt.py",
      "planned actions not clipped to the action space"),
+    ("dr-posterior-without-h", "dreamer.py", "post = self.post_net(torch.cat([h, embed], -1))",
+     "post = self.post_net(torch.cat([h * 0, embed], -1))", "test_dreamer.py", "the posterior sees the frame alone"),
+    ("dr-reward-nll-doubled", "dreamer.py", "reward = 0.5 * (wm.reward(feat)", "reward = 1.0 * (wm.reward(feat)",
+     "test_dreamer.py", "the reward NLL without its 1/2"),
+    ("td-reward-nll-doubled", "transdreamer.py", "reward = 0.5 * (wm.reward(feat)", "reward = 1.0 * (wm.reward(feat)",
+     "test_transdreamer.py", "the reward NLL without its 1/2"),
+    ("tt-sample-without-cut", "trajectory_transformer.py",
+     "tokens.append(torch.multinomial(filter_cdf(logits, self.args.cdf_act).softmax(-1), 1)[:, 0])",
+     "tokens.append(torch.multinomial(logits.softmax(-1), 1)[:, 0])", "test_trajectory_transformer.py",
+     "--decode sample ignores the --cdf-act cut"),
+    ("splt-stats-std-plus-one", "splt.py", "v.mean(0), v.std(0) + 1e-6", "v.mean(0), v.std(0) + 1.0", "test_splt.py",
+     "the statistics' std padded by 1, not 1e-6"),
+    ("dr-train-return-not-reset", "dreamer.py", "recent_returns, pending_eval = [], {}", "pending_eval = {}",
+     "test_dreamer.py", "a log row's return averages every episode so far"),
+    ("dr-eval-row-repeated", "dreamer.py", "recent_returns, pending_eval = [], {}", "recent_returns = []",
+     "test_dreamer.py", "the last evaluation repeated in every later log row"),
 ]
 
 
