@@ -89,7 +89,8 @@ def test_the_handout_gives_each_grading_commands_number_of_tests():
     text = open(os.path.join(ROOT, "docs", "assignments.md")).read()
     commands = re.findall(r"^Grade: `python -m pytest (\S+) -k \"(.+)\"`", text, re.M)  # in the page's order
     said = re.search(r"each grading command runs (.*?) tests in", " ".join(text.split())).group(1)  # "21, 17, ..."
-    runs = "; ".join(f"pytest.main(['--collect-only', '-q', '-o', 'addopts=', {f!r}, '-k', {k!r}])" for f, k in commands)
+    runs = "; ".join(f"pytest.main(['--collect-only', '-q', '-o', 'addopts=', {f!r}, '-k', {k!r}])"
+                     for f, k in commands)
     done = subprocess.run([sys.executable, "-c", "import pytest; " + runs], cwd=ROOT, capture_output=True, text=True,
                           env=NO_PLUGINS)  # one process collects all five: torch is imported once
     collected = re.findall(r"^(\d+)/\d+ tests collected", done.stdout, re.M)
