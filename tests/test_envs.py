@@ -304,6 +304,22 @@ def test_car_following_dataset():
     assert np.abs(single["actions"][:5] - expected).max() < 0.05  # IDM plus N(0, 0.01^2) noise
 
 
+def test_car_following_dataset_is_the_designs_mix_of_drivers():
+    # written from the design, not the code: per episode headway ~ U(0, 7) from the dataset's generator, then each
+    # step the IDM action plus N(0, 0.01^2) noise from the same generator; the same seed gives the same rows
+    rng, env, rows = np.random.default_rng(3), envs.CarFollowing(), []
+    obs, _ = env.reset(seed=3)
+    headway = rng.uniform(0.0, 7.0)
+    for _ in range(300):
+        action = (envs.idm_action(obs, headway) + rng.normal(0.0, 0.01, 1)).astype(np.float32)
+        rows.append(action)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            headway = rng.uniform(0.0, 7.0)
+    np.testing.assert_array_equal(envs.car_following_dataset(300, seed=3)["actions"], np.stack(rows))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # FourRooms-v0
 # ---------------------------------------------------------------------------------------------------------------
@@ -334,6 +350,20 @@ def test_four_rooms_dataset_has_reaching_and_wandering_episodes():
     assert 0.3 < np.mean(reached) < 1.0
     assert all(len(ep["rewards"]) <= 100 for ep in episodes)
     assert set(np.unique(data["actions"])) == {0, 1, 2, 3}
+
+
+def test_the_four_rooms_driver_is_greedy_half_the_episodes_with_a_fifth_random_moves():
+    env = envs.FourRooms()
+    driver, rng = envs.FourRoomsDriver(env), np.random.default_rng(0)
+    greedy = []
+    for _ in range(2000):
+        driver.reset(rng)
+        greedy.append(driver.greedy)
+    assert abs(np.mean(greedy) - 0.5) < 0.04  # half the episodes walk to the goal
+    driver.greedy, obs = True, np.array([1.0, 1.0, 1.0, 9.0], np.float32)  # from (1, 1) to (1, 9): the first move
+    first = int(np.argmin([env.distances_to((1, 9))[1 + dr, 1 + dc] % 10**6 for dr, dc in envs.MOVES]))  # wall: -1
+    # a greedy episode moves on its shortest path 80% of the time, and a random move (20%) is that one 1 time in 4
+    assert abs(np.mean([driver(obs, rng) == first for _ in range(4000)]) - (0.8 + 0.2 / 4)) < 0.02
 
 
 # ---------------------------------------------------------------------------------------------------------------

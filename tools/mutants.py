@@ -381,6 +381,12 @@ MUTANTS = [
      "test_dreamer.py", "a log row's return averages every episode so far"),
     ("dr-eval-row-repeated", "dreamer.py", "recent_returns, pending_eval = [], {}", "recent_returns = []",
      "test_dreamer.py", "the last evaluation repeated in every later log row"),
+    ("env-car-headway-narrow", "envs.py", "rng.uniform(0.0, 7.0) if headway is None",
+     "rng.uniform(0.0, 1.0) if headway is None", "test_envs.py", "the car dataset's drivers all reckless (U(0, 1))"),
+    ("env-driver-never-greedy", "envs.py", "self.greedy = bool(rng.random() < 0.5)",
+     "self.greedy = bool(rng.random() < 0.0)", "test_envs.py", "the four-rooms data walks at random only"),
+    ("env-driver-no-noise", "envs.py", "if not self.greedy or rng.random() < 0.2:", "if not self.greedy:",
+     "test_envs.py", "the four-rooms shortest paths without their random moves"),
 ]
 
 
