@@ -268,6 +268,21 @@ def test_critic_loss_regresses_the_lambda_return():
     assert critic_loss.item() == pytest.approx(0.46875 * 0.5 * y ** 2, rel=1e-5)
 
 
+def test_a_start_on_a_step_that_ended_weighs_nothing():
+    # the heads above, but every real step marked ended (cont 0): w_t = c_start d_0 ... d_{t-1} = 0, critic loss 0
+    agent, batch = _agent_and_batch(gamma=0.5)
+    batch = dict(batch, cont=torch.zeros_like(batch["cont"]))
+    _, _, states = agent.world_model_loss(batch)
+    with torch.no_grad():
+        for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
+                           (agent.target_critic, 2.0)):
+            head[-1].weight.zero_()
+            head[-1].bias.fill_(bias)
+    start = agent.start_states(states, batch, np.random.default_rng(0))
+    _, critic_loss, _ = agent.behaviour_loss(start)
+    assert start["cont"].eq(0).all() and critic_loss.item() == 0.0
+
+
 def test_unimix_keeps_every_action_possible_and_the_mode():
     actor = td.Actor(3, 4, 8, discrete=True, unimix=0.01)
     with torch.no_grad():

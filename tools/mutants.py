@@ -387,6 +387,9 @@ MUTANTS = [
      "self.greedy = bool(rng.random() < 0.0)", "test_envs.py", "the four-rooms data walks at random only"),
     ("env-driver-no-noise", "envs.py", "if not self.greedy or rng.random() < 0.2:", "if not self.greedy:",
      "test_envs.py", "the four-rooms shortest paths without their random moves"),
+    ("td-start-always-continues", "transdreamer.py", '"cont": batch["cont"][b, t],',
+     '"cont": torch.ones_like(batch["cont"][b, t]),', "test_transdreamer.py",
+     "an imagination start on an ended step still weighs 1"),
 ]
 
 
