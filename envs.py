@@ -216,7 +216,7 @@ class CarFollowing(gym.Env):
     The stopping lead brakes inside its stopping distance of the sign: it creeps to and past it at 1-2 m/s.
     """
 
-    dt, max_v, sign_x, crash_dist, crash_penalty, horizon = 0.25, 10.0, 70.0, 5.0, 100.0, 40
+    dt, max_v, sign_x, crash_dist, crash_penalty, max_steps = 0.25, 10.0, 70.0, 5.0, 100.0, 40
 
     def __init__(self, lead_stops=None):
         _require(lead_stops in (None, True, False), f"lead_stops must be None, True or False, got {lead_stops!r}")
@@ -251,7 +251,7 @@ class CarFollowing(gym.Env):
             self.lead_braking = False  # stopped once: speeds up again
         crashed = self.lead_x - self.ego_x <= self.crash_dist
         reward = self.dt * self.ego_v - (self.crash_penalty if crashed else 0.0)
-        truncated = self.steps >= self.horizon and not crashed
+        truncated = self.steps >= self.max_steps and not crashed
         return self._obs(), reward, crashed, truncated, {"success": not crashed, "lead_stops": self.lead_stops}
 
     def _obs(self):

@@ -287,12 +287,6 @@ def plan_score(rewards, gamma):
     return (rewards * discounts).sum(-1)
 
 
-def episode_length(env):
-    """Steps before truncation: the project envs' own limit, else the registered time limit."""
-    limit = getattr(env.unwrapped, "max_steps", None) or getattr(env.unwrapped, "horizon", None)
-    return limit or (env.spec.max_episode_steps if env.spec else None)
-
-
 def returns_to_go(rewards, gamma):
     """V_t = sum_{k>t} gamma^(k-t-1) r_k (the return after r_t; 0 at an episode's last step)."""
     values, running = np.zeros(len(rewards), np.float64), 0.0
@@ -335,7 +329,7 @@ def load_data(args):
     return envs.load_dataset(args.dataset), args.env_id
 
 
-STATISTICS = ("obs", "act", "diff", "reward", "value")  # each has a _mean and a _std buffer in the model
+STATISTICS = ("obs", "act", "diff", "reward", "value")  # each a _mean and _std buffer of the model
 
 
 def dataset_stats(episodes):
@@ -495,7 +489,8 @@ def evaluate(planner, env_id, episodes, batch=50, every=30.0):
     planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
     seeded 10_000 + i. A progress line at least every `every` seconds."""
     copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]
-    car, length = env_id == "CarFollowing-v0", episode_length(copies[0])
+    car = env_id == "CarFollowing-v0"
+    length = getattr(copies[0].unwrapped, "max_steps", None) or copies[0].spec.max_episode_steps
     returns, crashed, steps, start, last = [], [], 0, time.time(), time.time()
     for first in range(0, episodes, len(copies)):
         group = copies[:episodes - first]
@@ -654,10 +649,8 @@ def flag(name):
 
 
 CHOICES = {"aggregate": ("min", "max", "mean"), "device": ("auto", "cpu", "cuda")}
-POSITIVE = ["dataset_steps", "n_world", "n_policy", "window", "n_layer", "n_head", "n_embd",
-            "batch_size", "train_steps", "horizon", "context", "eval_episodes", "log_every",
-            "checkpoint_every"]
 NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "beta", "action_weight"]
+POSITIVE = [f.name for f in dataclasses.fields(Args) if f.type is int and f.name not in NON_NEGATIVE]
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
          (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
@@ -677,7 +670,11 @@ def validate(args):
         for name in names:
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
-    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    top = os.path.abspath(args.run_dir or "runs")  # the folder or its nearest existing parent
+    while not os.path.exists(top):
+        top = os.path.dirname(top)
+    require(os.path.isdir(top) and os.access(top, os.W_OK),
+            f"--run-dir: {top} is not a writable folder")
     earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
     ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
     require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"

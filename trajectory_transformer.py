@@ -361,12 +361,6 @@ def plan_score(rewards, gamma):
     return (rewards * discounts).sum(-1)
 
 
-def episode_length(env):
-    """Steps before truncation: the project envs' own limit, else the registered time limit."""
-    limit = getattr(env.unwrapped, "max_steps", None) or getattr(env.unwrapped, "horizon", None)
-    return limit or (env.spec.max_episode_steps if env.spec else None)
-
-
 @torch.no_grad()
 def beam_search(step, logits, cache, n_tokens, beam_width, placeholders=()):
     """Likelihood beam search: per episode the `beam_width` likeliest continuations of `n_tokens`.
@@ -547,7 +541,8 @@ def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.
     episodes, car = args.eval_episodes, env_id == "CarFollowing-v0"
     dims = range(obs_dim, obs_dim + planner.act_dim)  # the action's tokens
     copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]
-    space, length = copies[0].action_space, episode_length(copies[0])
+    space = copies[0].action_space
+    length = getattr(copies[0].unwrapped, "max_steps", None) or copies[0].spec.max_episode_steps
     returns, successes, n_steps, start, last = [], [], 0, time.time(), time.time()
     for first in range(0, episodes, len(copies)):
         group = copies[:episodes - first]
@@ -707,10 +702,8 @@ def flag(name):
 
 CHOICES = {"task": ("offline_rl", "imitation", "goal"), "strategy": ("quantile", "uniform"),
            "decode": ("beam", "sample"), "device": ("auto", "cpu", "cuda")}
-POSITIVE = ["dataset_steps", "n_bins", "n_layer", "n_head", "n_embd", "max_tokens", "batch_size",
-            "train_steps", "horizon", "context", "beam_width", "n_expand", "eval_episodes",
-            "log_every", "checkpoint_every"]
 NON_NEGATIVE = ["seed", "threads", "warmup", "weight_decay", "action_weight"]
+POSITIVE = [f.name for f in dataclasses.fields(Args) if f.type is int and f.name not in NON_NEGATIVE]
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"), (NON_NEGATIVE, lambda v: v >= 0, "non-negative"),
          (("lr",), lambda v: v > 0, "positive"), (("gamma",), lambda v: 0 <= v <= 1, "in [0, 1]"),
@@ -732,7 +725,11 @@ def validate(args):
     require(args.n_bins >= 2, f"--n-bins must be at least 2, got {args.n_bins}")
     require(args.n_embd % args.n_head == 0, f"--n-embd ({args.n_embd}) must divide by --n-head ({args.n_head})")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
-    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    top = os.path.abspath(args.run_dir or "runs")  # the folder or its nearest existing parent
+    while not os.path.exists(top):
+        top = os.path.dirname(top)
+    require(os.path.isdir(top) and os.access(top, os.W_OK),
+            f"--run-dir: {top} is not a writable folder")
     earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
     ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
     require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"
@@ -795,7 +792,7 @@ def check_fit(data, env_id):
 
 RESUMABLE = ("train_steps", "resume", "run_dir", "threads", "device", "eval_episodes", "log_every",
              "checkpoint_every", "eval_only")  # settings a resumed run may change
-PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")  # --eval-only may change these
+PLANNING = ("beam_width", "n_expand", "cdf_act", "decode", "horizon", "context")  # --eval-only too
 
 
 def check_resume(args):

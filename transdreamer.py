@@ -781,12 +781,9 @@ def flag(name):
     return "--" + name.rstrip("_").replace("_", "-")
 
 
-POSITIVE = ["total_steps", "train_every", "batch_size", "seq_len", "deter", "stoch", "classes",
-            "hidden", "cnn_depth", "horizon", "target_every", "eval_every", "eval_episodes",
-            "log_every", "checkpoint_every", "n_layer", "n_head", "imag_starts"]
 NON_NEGATIVE = ["seed", "pretrain", "threads", "kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]
+POSITIVE = [f.name for f in dataclasses.fields(Args) if f.type is int and f.name not in NON_NEGATIVE]
 CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}
-
 
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"),
@@ -809,7 +806,11 @@ def validate(args):
         for name in names:
             require(ok(getattr(args, name)), f"{flag(name)} must be {rule}, got {getattr(args, name)}")
     require(args.device != "cuda" or torch.cuda.is_available(), "--device cuda: no CUDA GPU here")
-    require(not os.path.isfile(args.run_dir), f"--run-dir: {args.run_dir} is a file, not a folder")
+    top = os.path.abspath(args.run_dir or "runs")  # the folder or its nearest existing parent
+    while not os.path.exists(top):
+        top = os.path.dirname(top)
+    require(os.path.isdir(top) and os.access(top, os.W_OK),
+            f"--run-dir: {top} is not a writable folder")
     earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
     ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
     require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"

@@ -55,7 +55,7 @@ def main(path):
     planner, args = load_planner(path)
     space = envs.CarFollowing().action_space
     decode = planner.plan if args.task == "offline_rl" else planner.imitate
-    length, seconds = tt.episode_length(envs.CarFollowing()), []
+    length, seconds = envs.CarFollowing.max_steps, []
 
     def drive_planner(seed):
         context = []  # the real transitions as bins, as tt.evaluate keeps them

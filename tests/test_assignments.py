@@ -2,6 +2,7 @@
 tests fail on the blanked copy (the suite itself shows that they pass on the original)."""
 
 import ast
+import concurrent.futures
 import csv
 import inspect
 import os
@@ -51,21 +52,6 @@ def test_every_exercise_names_real_functions_and_grading_tests(name):
     assert len(_selected(test_file, expr)) >= 3
     doc = open(os.path.join(ROOT, "docs", "assignments.md")).read()
     assert f'python -m pytest {test_file} -k "{expr}"' in doc and all(f"`{f}`" in doc for f in functions)
-
-
-CASES = [(name, function) for name, (_, functions, _, _) in sorted(ma.ASSIGNMENTS.items()) for function in functions]
-
-
-@pytest.mark.parametrize("name,function", CASES)
-def test_the_grading_tests_fail_when_the_function_is_blanked(tmp_path, name, function):
-    script, _, test_file, expr = ma.ASSIGNMENTS[name]
-    out = tmp_path / "student"
-    ma.make_assignment(str(out), script, [function])
-    assert "NotImplementedError" in (out / script).read_text()
-    done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file,
-                           "-k", expr], cwd=out, env=NO_PLUGINS, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 1, done.stdout[-2000:]  # 1: tests failed (5 would mean none was collected)
-    assert "NotImplementedError" in done.stdout
 
 
 def test_the_command_line_refuses_bad_input(tmp_path):
@@ -130,17 +116,31 @@ def test_no_line_of_the_answer_survives_anywhere_in_the_student_copy(tmp_path, n
 
 
 @pytest.mark.parametrize("name", sorted(ma.ASSIGNMENTS))
-def test_the_reference_answers_pass_the_grading_tests_of_a_student_copy(tmp_path, name):
-    # the copy also blanks every other function that holds a line of the answer (a twin in the other script, a
-    # benchmark's independent version): the grading tests must not need one of those
+def test_the_grading_tests_pass_the_answers_and_fail_with_any_one_function_blanked(tmp_path, name):
+    # the answers' copy blanks every other function that holds a line of the answer too (a twin in the other script,
+    # a benchmark's independent version): the grading tests must not need one of those
     script, functions, test_file, expr = ma.ASSIGNMENTS[name]
-    report = ma.make_assignment(str(tmp_path), script, functions)
-    if not report["blanked"]:  # nothing else blanked: with the answers back the copy is the repository itself
-        return
-    shutil.copy(os.path.join(ROOT, script), tmp_path / script)  # a student who wrote the reference's answers
-    done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file, "-k", expr],
-                          cwd=tmp_path, env=NO_PLUGINS, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-3000:]
+    copies = {}
+    if ma.make_assignment(str(tmp_path / "answers"), script, functions)["blanked"]:  # else: the repository itself
+        shutil.copy(os.path.join(ROOT, script), tmp_path / "answers" / script)  # a student who wrote the answers
+        copies["answers"] = tmp_path / "answers"
+    for function in functions:  # a student who wrote all but this one
+        ma.make_assignment(str(tmp_path / function), script, [function])
+        assert "NotImplementedError" in (tmp_path / function / script).read_text()
+        copies[function] = tmp_path / function
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test_file, "-k", expr]
+    env = dict(NO_PLUGINS, OMP_NUM_THREADS="1")  # two runs at a time, a thread each
+
+    def run(folder):
+        return subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=600)
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        done = dict(zip(copies, pool.map(run, copies.values())))
+    for copy, result in done.items():
+        if copy == "answers":
+            assert result.returncode == 0, result.stdout[-3000:]
+        else:  # 1: tests failed (5 would mean none was collected)
+            assert result.returncode == 1 and f"{copy}: your code" in result.stdout, (copy, result.stdout[-2000:])
 
 
 def test_grading_marks_each_submission_by_function_and_survives_broken_ones(tmp_path):

@@ -142,3 +142,14 @@ def test_resume_alone_goes_on_with_the_runs_own_settings(module, budget, own, tm
     with pytest.raises(SystemExit):  # a training setting given, at its default value too, must match the run's
         module.parse_args(["--resume", path, "--seed", "0"])
     assert capsys.readouterr().err.strip().splitlines()[-1].endswith("other settings: --seed 3 (now 0)")
+
+
+@pytest.mark.parametrize("module", [dreamer, transdreamer, trajectory_transformer, splt])
+def test_a_run_folder_that_cannot_be_made_is_refused_in_one_line(module, tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("")
+    for run_dir in ("notes.txt", "notes.txt/run"):  # a file, and a folder under one: os.makedirs would raise
+        with pytest.raises(SystemExit):
+            module.parse_args(["--run-dir", str(tmp_path / run_dir)])
+        assert capsys.readouterr().err.strip().splitlines()[-1].endswith(f"--run-dir: {tmp_path}/notes.txt is "
+                                                                         "not a writable folder")
+    module.validate(module.Args(run_dir=str(tmp_path / "new" / "run"), threads=1))  # a folder to be made is fine

@@ -398,7 +398,7 @@ def test_plan_score_by_hand():
 def test_planning_horizon_stops_at_the_episode_end():
     # CarFollowing-v0 ends after 40 steps: with horizon 3 the last two plans may only look 2 and 1 steps ahead
     model, windows, args = _model()
-    assert splt.episode_length(envs.CarFollowing()) == 40 and args.horizon == 3
+    assert envs.CarFollowing.max_steps == 40 and args.horizon == 3
 
     class Braking(splt.Planner):  # plans as usual, then brakes, so that no crash ends the episode early
         lengths = []

@@ -472,7 +472,7 @@ def test_planning_horizon_stops_at_the_episode_end():
             return np.zeros((len(obs), 1), np.int64)
 
     planner = Braking(model, disc, args, obs_dim=4, act_dim=1, device="cpu")
-    assert tt.episode_length(tt.envs.CarFollowing()) == 40
+    assert tt.envs.CarFollowing.max_steps == 40
     tt.evaluate(planner, "CarFollowing-v0", args, obs_dim=4)
     assert planner.horizons == [3] * 38 + [2, 1]
 

@@ -248,19 +248,24 @@ def test_world_model_overfits_a_fixed_batch():
     assert recon[-1] < mean_frame / 2  # and the sprites are reconstructed, not only the background
 
 
-def test_critic_loss_regresses_the_lambda_return():
-    # A model that pays r = 1 on every imagined step and never ends (continuation logit 50: d_t = gamma = 0.5), and a
-    # target critic that reads v = r / (1 - gamma) = 2 everywhere: every lambda-return is exactly 2. The online critic
-    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2, and the weights
-    # w_t = gamma^t for t = 0..3 (real starts, which never end on this task) have the mean 1.875 / 4 = 0.46875.
-    agent, batch = _agent_and_batch(gamma=0.5)
+def _constant_heads_start(agent, batch):
+    # reward 1, continuation logit 50, online critic 0, target critic 2 everywhere; the starts of imagination
     _, _, states = agent.world_model_loss(batch)
     with torch.no_grad():
         for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
                            (agent.target_critic, 2.0)):
             head[-1].weight.zero_()
             head[-1].bias.fill_(bias)
-    start = agent.start_states(states, batch, np.random.default_rng(0))
+    return agent.start_states(states, batch, np.random.default_rng(0))
+
+
+def test_critic_loss_regresses_the_lambda_return():
+    # A model that pays r = 1 on every imagined step and never ends (continuation logit 50: d_t = gamma = 0.5), and a
+    # target critic that reads v = r / (1 - gamma) = 2 everywhere: every lambda-return is exactly 2. The online critic
+    # outputs 0, so the loss is mean_t w_t * 0.5 * (0 - y)^2 with y = 2, and the weights
+    # w_t = gamma^t for t = 0..3 (real starts, which never end on this task) have the mean 1.875 / 4 = 0.46875.
+    agent, batch = _agent_and_batch(gamma=0.5)
+    start = _constant_heads_start(agent, batch)
     assert start["cont"].eq(1).all()
     _, critic_loss, metrics = agent.behaviour_loss(start)
     y = 2.0
@@ -272,13 +277,7 @@ def test_a_start_on_a_step_that_ended_weighs_nothing():
     # the heads above, but every real step marked ended (cont 0): w_t = c_start d_0 ... d_{t-1} = 0, critic loss 0
     agent, batch = _agent_and_batch(gamma=0.5)
     batch = dict(batch, cont=torch.zeros_like(batch["cont"]))
-    _, _, states = agent.world_model_loss(batch)
-    with torch.no_grad():
-        for head, bias in ((agent.wm.reward, 1.0), (agent.wm.cont, 50.0), (agent.critic, 0.0),
-                           (agent.target_critic, 2.0)):
-            head[-1].weight.zero_()
-            head[-1].bias.fill_(bias)
-    start = agent.start_states(states, batch, np.random.default_rng(0))
+    start = _constant_heads_start(agent, batch)
     _, critic_loss, _ = agent.behaviour_loss(start)
     assert start["cont"].eq(0).all() and critic_loss.item() == 0.0
 

@@ -195,6 +195,8 @@ MUTANTS = [
      "own = RESUMABLE", "test_checkpoints.py", "--resume alone trains to the default budget, not the run's own"),
     ("splt-run-dir-overwritten", "splt.py", "require(not earlier or args.resume", "require(True or args.resume",
      "test_checkpoints.py", "a new run writes over an earlier run's folder"),
+    ("tt-run-dir-file-accepted", "trajectory_transformer.py", "require(os.path.isdir(top) and os.access(top, os.W_OK),",
+     "require(os.access(top, os.W_OK),", "test_checkpoints.py", "a --run-dir under a file passes, os.makedirs raises"),
     ("tt-eval-only-replaces-given", "trajectory_transformer.py", 'given = getattr(args, "given", ',
      'given = getattr(args, "no_such_attribute", ', "test_checkpoints.py",
      "--eval-only replaces a flag given at its default value with the checkpoint's"),
