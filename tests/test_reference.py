@@ -85,6 +85,8 @@ def test_docstring_details_and_deviations_are_one_line_each_and_numbered_as_on_t
     page = _read(f"docs/{script[:-3]}.md")
     section = page.split("## Implementation details", 1)[1].split("\n## ", 1)[0]
     assert re.findall(r"^(\d+)\. ", section, re.M) == [n for n, _ in details]  # the page's list, the same numbers
+    section = page.split("## Deviations", 1)[1].split("\n## ", 1)[0]
+    assert len(re.findall(r"^- ", section, re.M)) == len(deviations)  # one bullet per docstring deviation
 
 
 def _slug(heading):
