@@ -8,8 +8,10 @@ both balls in order, 3 each); on CarFollowing-v0 a crash costs -100, so a return
 without one.
 """
 
+import csv
 import dataclasses
 import os
+import types
 
 import pytest
 import torch
@@ -153,3 +155,49 @@ def test_a_run_folder_that_cannot_be_made_is_refused_in_one_line(module, tmp_pat
         assert capsys.readouterr().err.strip().splitlines()[-1].endswith(f"--run-dir: {tmp_path}/notes.txt is "
                                                                          "not a writable folder")
     module.validate(module.Args(run_dir=str(tmp_path / "new" / "run"), threads=1))  # a folder to be made is fine
+
+
+@pytest.mark.parametrize("module,tiny", [(dreamer, {}), (transdreamer, dict(n_layer=1, n_head=2, imag_starts=4))])
+def test_a_resumed_runs_speed_and_wall_time_count_from_where_it_went_on(module, tiny, tmp_path, monkeypatch):
+    # a clock that ticks one second per step of the training env (evaluation envs are made without a seed): every
+    # logged row reads 1 step/s and wall_min = step / 60, before the resume at step 80 and after it (a speed over
+    # all steps would read 120 / 40 = 3 at step 120; a wall time that forgot the first run, 40 / 60 there)
+    clock, make_env = [0.0], module.make_env
+
+    def ticking(args, seed=None):
+        env = make_env(args, seed)
+        if seed is not None:
+            step = env.step
+            env.step = lambda action: clock.__setitem__(0, clock[0] + 1.0) or step(action)
+        return env
+
+    monkeypatch.setattr(module, "make_env", ticking)
+    monkeypatch.setattr(module, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    values = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, batch_size=2, seq_len=8, horizon=3,
+                  env_id="HiddenOrderBalls-v0", total_steps=80, prefill=60, pretrain=1, train_every=20,
+                  eval_every=1000, eval_episodes=1, log_every=40, checkpoint_every=80, threads=1,
+                  run_dir=str(tmp_path / "run"), **tiny)
+    module.main(module.Args(**values))
+    module.main(module.Args(**dict(values, total_steps=160, resume=str(tmp_path / "run" / "checkpoint.pt"))))
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [(int(r["step"]), float(r["sps"]), float(r["wall_min"])) for r in rows] == [
+        (step, 1.0, round(step / 60, 3)) for step in (40, 80, 120, 160)]
+
+
+@pytest.mark.parametrize("module,speed,tiny", [
+    (trajectory_transformer, "tokens_per_s", dict(n_bins=10, beam_width=2)),  # 2 windows of 4 transitions of 7 tokens
+    (splt, "steps_per_s", dict(window=4, n_world=1, n_policy=1))])
+def test_a_resumed_planners_speed_counts_from_where_it_went_on(module, speed, tiny, tmp_path, monkeypatch):
+    # a clock that ticks one second per batch drawn: every logged row reads one update per second, before the
+    # resume at update 4 and after it (a speed over all updates would read 6 / 2 = 3 times that at update 6)
+    clock, sample = [0.0], module.Windows.sample
+    monkeypatch.setattr(module.Windows, "sample", lambda *a: clock.__setitem__(0, clock[0] + 1.0) or sample(*a))
+    monkeypatch.setattr(module, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    values = dict(dataset_steps=200, n_layer=1, n_head=1, n_embd=8, batch_size=2, train_steps=4, warmup=1,
+                  horizon=2, context=2, eval_episodes=1, log_every=2, checkpoint_every=4, threads=1,
+                  run_dir=str(tmp_path / "run"), **tiny)
+    module.main(module.Args(**values))
+    module.main(module.Args(**dict(values, train_steps=8, resume=str(tmp_path / "run" / "checkpoint.pt"))))
+    rows = [r for r in csv.DictReader(open(tmp_path / "run" / "metrics.csv")) if r[speed]]
+    per_update = 2 * 4 * 7 if module is trajectory_transformer else 1  # tokens or steps of one update
+    assert [(int(r["step"]), float(r[speed])) for r in rows] == [(step, per_update) for step in (2, 4, 6, 8)]
