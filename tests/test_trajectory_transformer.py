@@ -129,6 +129,24 @@ def test_cached_decoding_equals_recomputation(goal_dim):
     torch.testing.assert_close(torch.cat(pieces, 1), full, atol=1e-5, rtol=1e-5)
 
 
+def test_beam_selection_reuses_a_spare_level_only_where_the_kept_and_coming_keys_fit():
+    # D = 5: positions 4, 9, 14 are value tokens, never cached. keep(room 5) makes a level of 5 slots; 3 keys go in;
+    # keep(room 4) gathers them into a new level (the 5-slot one becomes spare); 2 more keys; keep(room 3) must not
+    # reuse the 5-slot spare for those 5 keys and 3 to come, and decoding stays that of the whole sequence
+    model = _model()
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    bins, rows = torch.randint(0, 7, (2, 15)), torch.arange(2)
+    with torch.no_grad():
+        full = model(bins, 0)
+        cache = tt.Cache(model, 2, 5)
+        pieces = [model(bins[:, :5], 0, cache)]
+        for room, (a, b) in ((5, (5, 8)), (4, (8, 11)), (3, (11, 15))):
+            cache.keep(rows, room)
+            pieces += [model(bins[:, t:t + 1], t, cache) for t in range(a, b)]
+    torch.testing.assert_close(torch.cat(pieces, 1), full, atol=1e-5, rtol=1e-5)
+
+
 class RecomputePlanner(tt.Planner):
     """The same searches with every token's logits recomputed from the row's whole history."""
 
