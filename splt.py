@@ -204,13 +204,10 @@ class SPLT(nn.Module):
         self.policy_combine = nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C))
         self.action_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, act_dim))  # from s_t tokens
         self.world_head = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, obs_dim + 2))  # a_t: ds, r, V
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m):
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, std=0.02)
-            nn.init.zeros_(m.bias)
+        for m in self.modules():  # minGPT's init: weights N(0, 0.02), biases 0
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
 
     def normalize(self, obs, act):
         return (obs - self.obs_mean) / self.obs_std, (act - self.act_mean) / self.act_std

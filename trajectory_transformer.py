@@ -152,14 +152,11 @@ class GPT(nn.Module):
         self.blocks = nn.ModuleList([Block(n_embd, n_head, dropout) for _ in range(n_layer)])
         self.ln_f = nn.LayerNorm(n_embd)
         self.head = nn.Parameter(torch.randn(D, n_embd, n_bins) * 0.02)  # one per position in D
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m):
-        if isinstance(m, (nn.Linear, nn.Embedding)):
-            nn.init.normal_(m.weight, std=0.02)
-            if isinstance(m, nn.Linear) and m.bias is not None:
-                nn.init.zeros_(m.bias)
+        for m in self.modules():  # minGPT's init: weights N(0, 0.02), biases 0
+            if isinstance(m, (nn.Linear, nn.Embedding)):
+                nn.init.normal_(m.weight, std=0.02)
+                if isinstance(m, nn.Linear) and m.bias is not None:
+                    nn.init.zeros_(m.bias)
 
     def _run(self, x, pos, cache):
         """x (B, L, C) at positions pos (L,) (-1: a goal token, visible to every query)."""
