@@ -175,11 +175,9 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
-    def forward(self, x, allowed, past=None, last=False, shared=None):
-        """x (B, L, d); past (k, v) each (B, nh, P, hs), earlier keys and values that x's are appended to; `last`:
-        the output at the last position only (B, 1, d). Without `shared`, allowed (B, 1, L, P + L) masks every key.
-        With `shared`, keys and values (nh, S, hs) that all B rows may read (one new token per row, L = 1),
-        allowed (B, 1, 1, S) masks those, and each row also reads its own past and itself."""
+    def forward(self, x, allowed, past=None, last=False):
+        """x (B, L, d); past (k, v) each (B, nh, P, hs): the earlier keys and values, x's appended;
+        allowed (B, 1, L, P + L) masks the keys; `last`: the last output only (B, 1, d)."""
         B, L, d = x.shape
         q, k, v = (t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)  # (B, nh, L, hs)
                    for t in self.qkv(self.ln_1(x)).split(d, 2))
@@ -187,19 +185,9 @@ class Block(nn.Module):
             q, x, allowed = q[:, :, -1:], x[:, -1:], allowed[..., -1:, :]
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
-        if shared is None:
-            return self.out(x, F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)), (k, v)
-        S = shared[0].shape[1]
-        to_shared = torch.einsum("kqhd,hsd->khqs", q.transpose(1, 2), shared[0])  # (B, nh, 1, S)
-        score = torch.cat([to_shared.masked_fill(~allowed, -1e9), q @ k.transpose(2, 3)], 3)
-        w = (score / q.shape[-1] ** 0.5).softmax(-1)  # (B, nh, 1, S + P + 1)
-        y = torch.einsum("khqs,hsd->khqd", w[..., :S], shared[1]) + w[..., S:] @ v
-        return self.out(x, y), (k, v)
-
-    def out(self, x, y):
-        """The residual stream after attention output y (B, nh, L, hs): projection, then the MLP."""
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)  # (B, nh, L, hs)
         x = x + self.proj(y.transpose(1, 2).reshape(x.shape))
-        return x + self.mlp(self.ln_2(x))
+        return x + self.mlp(self.ln_2(x)), (k, v)
 
 
 class TSSM(nn.Module):
@@ -222,15 +210,13 @@ class TSSM(nn.Module):
         z = F.one_hot(logits.argmax(-1), self.classes).float() if mode else straight_through_sample(logits)
         return z.flatten(-2)
 
-    def transformer(self, tokens, pos, allowed, cache=None, shared=None, last=False):
+    def transformer(self, tokens, pos, allowed, cache=None, last=False):
         """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: each block's
-        earlier keys and values; shared: each block's keys and values that all B rows may read
-        (Block.forward's `shared`); `last`: the output at the last position only. Returns outputs
-        (B, L or 1, d) and the cache extended by the tokens."""
+        earlier keys and values; `last`: the last position's output only. Returns outputs (B, L or
+        1, d) and the cache extended by the tokens."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
-            x, present = block(x, allowed, None if cache is None else cache[i], last=last and i == len(self.blocks) - 1,
-                               shared=None if shared is None else shared[i])
+            x, present = block(x, allowed, None if cache is None else cache[i], last=last and i == len(self.blocks) - 1)
             layers.append(present)
         return self.ln_f(x), layers
 
@@ -399,8 +385,8 @@ class TransDreamer(nn.Module):
 
     def start_states(self, states, batch, rng):
         """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real
-        history, and the keys and values of each window's first C = T - 1 - H tokens (all that a
-        start can see), which the window's starts share."""
+        history, and the keys and values of their window's first C = T - 1 - H tokens (all that a
+        start can see)."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -408,36 +394,29 @@ class TransDreamer(nn.Module):
         return {"b": b, "t": t, "z": states["z"][b, t].detach(), "h": states["h"][b, t].detach(),
                 "cont": batch["cont"][b, t], "z_hist": states["z"][b, :C].detach(),
                 "a_hist": batch["prev_action"][b, 1:C + 1], "is_first": batch["is_first"][b, :C + 1],
-                "kv": [(k[:, :, :C].detach(), v[:, :, :C].detach()) for k, v in states["kv"]]}
+                "kv": [(k[b, :, :C].detach(), v[b, :, :C].detach()) for k, v in states["kv"]]}
 
     def imagine(self, start):
         """Roll the TSSM forward `horizon` steps from the starts with actor actions, a token a step.
 
-        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s+1]).
-        Step i appends [z, a] at position t + i and reads h_{t+i+1} from its output. The new token
-        reads its window's history (keys and values from `start`, shared by the window's starts)
-        and its own earlier tokens: the states of recomputing the whole sequence every step (the
-        reference's way), given keys of the current weights (update() recomputes them).
+        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s+1]),
+        their keys and values in `start`. Step i appends [z, a] at position t + i to that key-value
+        cache and reads h_{t+i+1} from its output: the states of recomputing the whole sequence
+        every step (the reference's way), given current keys (update() recomputes them).
         Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
-        tssm, H = self.wm.tssm, self.args.horizon
-        (B, nh, C, hs), K, dev = start["kv"][0][0].shape, len(start["t"]), start["z"].device
+        tssm, t, C = self.wm.tssm, start["t"], start["z_hist"].shape[1]
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
-        same = episode[:, :C] == episode.gather(1, start["t"][:, None])  # (K, C) the start's episode
-        key_ok = same & (torch.arange(C, device=dev)[None] < start["t"][:, None])  # real history
-        # every window's context keys (nh, B * C, hs); a start reads its own window's history only
-        shared = [tuple(x.transpose(0, 1).reshape(nh, B * C, hs) for x in kv) for kv in start["kv"]]
-        own = torch.arange(B, device=dev)[None, :, None] == start["b"][:, None, None]  # (K, B, 1)
-        shared_ok = (own & key_ok[:, None]).reshape(K, 1, 1, B * C)
-        layers = [None] * len(tssm.blocks)  # the imagined tokens' keys and values: none yet
-        h, z = start["h"], start["z"]
+        same = episode[:, :C] == episode.gather(1, t[:, None])  # (K, C) the start's episode
+        history = same & (torch.arange(C, device=t.device)[None] < t[:, None])  # (K, C) visible
+        layers, h, z = start["kv"], start["h"], start["z"]  # per block: keys, values (K, nh, C, hs)
         feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
-        for i in range(H):
+        for i in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
             action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
             logp = dist.log_prob(action)
             token = tssm.token(torch.cat([z, action], -1))[:, None]  # (K, 1, d) at position t + i
-            out, layers = tssm.transformer(token, start["t"][:, None] + i, shared_ok, layers,
-                                           shared)
+            allowed = torch.cat([history, history.new_ones(len(t), i + 1)], 1)[:, None, None]
+            out, layers = tssm.transformer(token, t[:, None] + i, allowed, layers)
             h = out[:, -1]
             z = tssm.sample(tssm.prior_net(h))
             feats.append(torch.cat([h, z], -1))

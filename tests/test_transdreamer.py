@@ -190,9 +190,9 @@ def test_update_imagines_from_a_context_recomputed_with_the_updated_weights():
                                       start["is_first"])
         torch.testing.assert_close(start["h"], fresh["h"][torch.arange(len(start["t"])), start["t"]],
                                    atol=1e-5, rtol=1e-5)
-        for (k, v), (k2, v2) in zip(start["kv"], fresh["kv"]):  # the windows' keys, read by each start's b
-            torch.testing.assert_close(k[start["b"]], k2, atol=1e-5, rtol=1e-5)
-            torch.testing.assert_close(v[start["b"]], v2, atol=1e-5, rtol=1e-5)
+        for (k, v), (k2, v2) in zip(start["kv"], fresh["kv"]):  # each start's keys: its own window's
+            torch.testing.assert_close(k, k2, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(v, v2, atol=1e-5, rtol=1e-5)
         torch.manual_seed(2)
         cached = agent.imagine(start)
         torch.manual_seed(2)
@@ -828,8 +828,9 @@ def test_batched_evaluation_plays_the_same_episodes_as_one_at_a_time():
 
 
 def test_a_start_reads_exactly_its_own_episode_history_before_t():
-    # noise written into one window's context keys and values at position s must move the imagined states of the
-    # starts of that window with t > s in the same episode (step 3 starts an episode), and of no other start
+    # noise written into the starts' context keys and values at position s must move the imagined states of the
+    # starts with t > s in the same episode (step 3 starts an episode), and of no other start: not at t = s, whose
+    # real token [z_t, a_t] the imagined one replaces
     agent, batch = _agent_and_batch()
     batch["is_first"][:, 3] = 1.0
     with torch.no_grad():
@@ -837,19 +838,20 @@ def test_a_start_reads_exactly_its_own_episode_history_before_t():
         start = agent.start_states(states, batch, np.random.default_rng(1))
         torch.manual_seed(2)
         base = agent.imagine(start)[0]
-        b, t = start["b"].numpy(), start["t"].numpy()
+        t = start["t"].numpy()
         expected = []
         for s in (1, 4):
             noisy = dict(start, kv=[tuple(x.clone() for x in kv) for kv in start["kv"]])
             for k, v in noisy["kv"]:
-                k[0, :, s] += 5.0
-                v[0, :, s] -= 5.0
+                k[:, :, s] += 5.0
+                v[:, :, s] -= 5.0
             torch.manual_seed(2)
             moved = (agent.imagine(noisy)[0] - base).abs().amax((0, 2)) > 1e-4  # per start
             same_episode = (t >= 3) == (s >= 3)
-            expected.append((b == 0) & (s < t) & same_episode)
+            expected.append((s < t) & same_episode)
             np.testing.assert_array_equal(moved.numpy(), expected[-1])
-    assert expected[1].any() and ((b == 0) & (1 < t)).any()  # s = 4 moves a start; s = 1 is hidden by the episode cut
+    # s = 4 moves some starts and not those at t = 4; s = 1 is hidden by the episode cut from the starts after it
+    assert expected[1].any() and (t == 4).any() and (1 < t).any()
 
 
 SPACES_td = '''
