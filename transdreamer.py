@@ -13,7 +13,7 @@ Implementation details:
  4. Heads on [h_t, z_t]: decoder, reward (unit-variance Gaussians), continuation (Bernoulli).
  5. Loss: recon + eta_r reward + eta_c continuation NLL + kl_scale * balanced KL(q(z_t|x_t) || p).
  6. After the world model's step the window's h, keys and values are recomputed without gradient.
- 7. Imagination from K starts (b, t <= T - 1 - H), their window's history shared, a token a step.
+ 7. Imagination from K starts (b, t <= T - 1 - H), each reading its window's history, a token a step.
  8. Behaviour learning as in dreamer.py: lambda-returns, REINFORCE, entropy bonus, slow critic.
  9. Acting keeps the last T - 1 real tokens and their keys; sampled actions in training, else the mode.
 
