@@ -1,6 +1,6 @@
 """Plant plausible bugs, one at a time, and check that the grading tests catch each.
 
-    python tools/mutants.py                 # every bug in MUTANTS (two halves side by side, one thread each: 15-35 min)
+    python tools/mutants.py                 # every bug in MUTANTS (two halves side by side, one thread each: 13-36 min)
     python tools/mutants.py --only td- tt-  # the bugs whose name starts with one of these prefixes
     python tools/mutants.py --list          # the bugs, without running anything
 
