@@ -4,12 +4,11 @@
 
 Both models at the default laptop sizes (width 128, 16 x 16 latents, HiddenOrderBalls-v0 with 2 balls and 14x14
 egocentric frames, windows 16 x 32, horizon 15, K = 256 imagination starts for TransDreamer, all B*T = 512 starts
-for Dreamer). Prints
-milliseconds per world-model update (forward, backward, optimizer step) and per imagination rollout (no
-gradient), with the cache/recompute ratio measured in the same run; then TransDreamer's acting per env step over a
-100-step episode (windows of 32 and of 100) with its key-value cache and recomputing the history at every step,
-and each agent's 50-episode
-evaluation (untrained weights, 100-step episodes) on 50 env copies in one batch against one copy at a time.
+for Dreamer). Prints milliseconds per world-model update (forward, backward, optimizer step) and per imagination
+rollout (no gradient), with the cache/recompute ratio measured in the same run; then TransDreamer's acting per env
+step over a 100-step episode (windows of 32 and of 100) with its key-value cache and recomputing the history at
+every step, and each agent's 50-episode evaluation (untrained weights, 100-step episodes) on 50 env copies in one
+batch against one copy at a time. Each figure is the fastest of its repeats (--repeats; acting 5, evaluation 3).
 """
 
 import argparse
@@ -76,11 +75,14 @@ def imagine_recomputed(agent, start):
 
 
 def timed(fn, repeats):
+    """Milliseconds per call of `fn`: the fastest of `repeats` calls after a warm-up (the least disturbed)."""
     fn()  # warm-up
-    t0 = time.perf_counter()
+    times = []
     for _ in range(repeats):
+        t0 = time.perf_counter()
         fn()
-    return (time.perf_counter() - t0) / repeats * 1000
+        times.append(time.perf_counter() - t0)
+    return min(times) * 1000
 
 
 def main():
@@ -138,7 +140,7 @@ def acting_and_evaluation():
                 state = agent.initial_state("cpu")
                 for _ in range(100):
                     state = agent.act(frame, state if keep else (state[0], None), explore=False)[1]
-            ms[name] = timed(episode, 3) / 100
+            ms[name] = timed(episode, 5) / 100
         print(f"TSSM acting per env step (100-step episode, T = {seq_len}): cached {ms['cached']:.2f} ms, "
               f"recomputed {ms['recomputed']:.2f} ms: x{ms['recomputed'] / ms['cached']:.2f}")
     for name, module, cls in (("Dreamer", dreamer, dreamer.Dreamer),
@@ -146,8 +148,8 @@ def acting_and_evaluation():
         args = module.parse_args([])
         copies = [module.make_env(args) for _ in range(50)]
         agent = cls(copies[0].observation_space.shape, 4, True, args).eval()
-        batched = timed(lambda: module.evaluate(agent, copies, 50, "cpu", 0), 1) / 1000
-        one = timed(lambda: module.evaluate(agent, copies[:1], 50, "cpu", 0), 1) / 1000
+        batched = timed(lambda: module.evaluate(agent, copies, 50, "cpu", 0), 3) / 1000
+        one = timed(lambda: module.evaluate(agent, copies[:1], 50, "cpu", 0), 3) / 1000
         print(f"{name} evaluation, 50 episodes: one at a time {one:.2f} s, batched {batched:.2f} s: "
               f"x{one / batched:.1f}")
 
