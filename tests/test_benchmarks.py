@@ -6,6 +6,8 @@ import shutil
 import subprocess
 import sys
 
+from benchmarks import planners_file_dataset as bench  # the drivers behind the InvertedPendulum-v5 rows
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
@@ -62,3 +64,14 @@ def test_figure_scripts_refuse_a_wrong_checkpoint_in_one_line():
                            "not a readable dreamer.py checkpoint")):
         done = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert done.returncode == 1 and message in done.stderr and "Traceback" not in done.stderr, done.stderr[-500:]
+
+
+def test_the_file_dataset_benchmark_references_mean_what_its_page_says():
+    # u = K_lin . obs holds the pole up for the whole episode (InvertedPendulum-v5 truncates at 1000 steps, +1 each)
+    assert bench.reference_return(bench.driver(1.0, 0.0), episodes=2) == 1000.0
+    # uniform actions in [-3, 3] drop it within a few steps; the sign of the gain matters: -K_lin drops it too
+    assert bench.reference_return(lambda obs, rng: rng.uniform(-3, 3, 1).astype("float32"), episodes=2) < 20
+    assert bench.reference_return(bench.driver(-1.0, 0.0), episodes=2) < 20
+    data = bench.envs.collect_dataset(bench.envs.make_env(bench.ENV_ID), bench.driver(), 20_000, 0)
+    returns = [ep["rewards"].sum() for ep in bench.envs.split_episodes(data)]
+    assert min(returns) < 60 and max(returns) == 1000  # mixed data: drivers that drop the pole and that hold it
