@@ -6,9 +6,10 @@ path of trajectory_transformer.py and splt.py, end to end, on InvertedPendulum-v
 
 `run` writes the dataset of seed K with envs.collect_dataset and envs.save_dataset (100,000 steps of linear
 drivers u = g (K_lin . obs) + N(0, sigma^2), clipped to [-3, 3], with g ~ U(0.1, 1) and sigma ~ U(0.2, 1) drawn per
-episode: about a quarter balance the pole for all 1000 steps, half drop it within 60), then runs the script with
-`--dataset runs/bench_file_dataset/METHOD_seedK.npz --env-id InvertedPendulum-v5 --train-steps 3000 --eval-episodes 10`
-(its own defaults otherwise; extra flags go to the script, e.g. --threads 1). It replaces the seed's rows in
+episode: about a quarter hold the pole for all 1000 steps, half drop it within 60; `run` prints both shares), then
+runs the script with `--dataset runs/bench_file_dataset/METHOD_seedK.npz --env-id InvertedPendulum-v5 --train-steps
+3000 --eval-episodes 10` (its own defaults otherwise; extra flags go to the script, e.g. --threads 1) and prints its
+wall time. It replaces the seed's rows in
 docs/trajectory_transformer/inverted_pendulum.csv (policy, seed, mean_return, updates): the planner's and the
 dataset episodes' mean return. `table` prints mean +- std over seeds, then three references on the same 10
 evaluation episodes (seeded 10_000 + i, as the scripts' evaluate): the best driver (g = 1, sigma = 0.3), the drivers'
@@ -16,10 +17,12 @@ mean gain without noise (g = 0.55) and uniform random actions. Both read and wri
 --update-docs (then the committed copy in docs/).
 """
 
+import argparse
 import csv
 import os
 import shutil
 import sys
+import time
 
 import numpy as np
 
@@ -74,7 +77,9 @@ def run(method, extra):
         import splt as module
     else:
         sys.exit(f"unknown method {method!r}: trajectory_transformer or splt")
-    seed = int(extra[extra.index("--seed") + 1]) if "--seed" in extra else 0  # the dataset's seed too
+    parser = argparse.ArgumentParser(prog=f"planners_file_dataset.py run {method}", add_help=False)
+    parser.add_argument("--seed", type=int, default=0)
+    seed, start = parser.parse_known_args(extra)[0].seed, time.time()  # the dataset's seed too
     path = f"runs/bench_file_dataset/{method}_seed{seed}.npz"  # the same data for either method
     data = envs.collect_dataset(envs.make_env(ENV_ID), driver(), 100_000, seed)
     envs.save_dataset(path, data)
@@ -82,8 +87,11 @@ def run(method, extra):
     shutil.rmtree(run_dir, ignore_errors=True)  # a new run replaces the last one
     args = module.parse_args(["--dataset", path, *SHARED, "--run-dir", run_dir] + extra)
     out = module.main(args)
-    episodes = envs.split_episodes(data)
-    new = {method: out["eval_return"], "dataset": np.mean([ep["rewards"].sum() for ep in episodes])}
+    returns = np.array([ep["rewards"].sum() for ep in envs.split_episodes(data)])
+    print(f"dataset, seed {seed}: {len(returns)} episodes, {np.mean(returns >= 1000):.0%} hold the pole for 1000 "
+          f"steps, {np.mean(returns <= 60):.0%} drop it within 60; {method}: {(time.time() - start) / 60:.1f} min, "
+          f"{out['eval_seconds'] / 60:.1f} of them evaluating")
+    new = {method: out["eval_return"], "dataset": returns.mean()}
     rows = [r for r in read_rows() if not (r["policy"] in new and int(r["seed"]) == seed)]
     for name, ret in new.items():
         rows.append({"policy": name, "seed": seed, "mean_return": round(float(ret), 1),
