@@ -97,8 +97,7 @@ class Args:
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model, no training; unset "
-                                 "settings are the checkpoint's")
+    eval_only: bool = arg(False, "evaluate the --resume model, no training; unset flags as saved")
     run_dir: str = arg("", "output folder (default runs/dreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -141,9 +140,8 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid (it places small
-    sprites sooner than a deep stack of deconvolutions), one transposed conv up, one conv, in [0, 1]
-    units; vectors: an MLP."""
+    """features -> mean of x. Images: a Linear onto a half-resolution grid (it places small sprites
+    sooner than deep deconvolutions), a transposed conv, a conv, in [0, 1]; vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -303,8 +301,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
     rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
     .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
-    discounted return bootstrapped with v_H.
-    """
+    discounted return bootstrapped with v_H."""
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
     # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
@@ -372,19 +369,17 @@ class Dreamer(nn.Module):
 
     def imagine(self, start):
         """Roll the prior `horizon` steps from start["h"], start["z"] (N, ...) with actor actions.
-        Returns feats (H+1, N, F) and the actions, log-probabilities and entropies (H, N, ...) at s_0 .. s_{H-1}."""
+        Returns feats (H+1, N, F) and the actions, log-probs and entropies (H, N, ...) at s_0 .. s_{H-1}."""
         h, z = start["h"], start["z"]
-        feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
+        feats, steps = [torch.cat([h, z], -1)], []
         for _ in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
             action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
-            logp = dist.log_prob(action)
+            logp = dist.log_prob(action)  # -logp: a tanh-Gaussian's entropy from one sample
             h, z, _ = self.wm.rssm.img_step(h, z, action)
             feats.append(torch.cat([h, z], -1))
-            actions.append(action)
-            logps.append(logp)
-            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one sample
-        return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+            steps.append((action, logp, dist.entropy() if self.discrete else -logp))
+        return torch.stack(feats), *map(torch.stack, zip(*steps))  # actions, log-probs, entropies
 
     def behaviour_loss(self, start):
         """Actor and critic losses (DreamerV2 eq. 5, 6) imagined from the N states of `start`, model frozen.
@@ -448,14 +443,10 @@ class Replay:
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
                      "prev_action": np.zeros((capacity, act_dim), np.float32),
-                     "reward": np.zeros(capacity, np.float32),
-                     "cont": np.zeros(capacity, np.float32),
-                     "is_first": np.zeros(capacity, np.float32)}
+                     **{k: np.zeros(capacity, np.float32) for k in ("reward", "cont", "is_first")}}
         self.size = 0
 
     def add(self, obs, prev_action, reward, cont, is_first):
-        if self.size == len(self.data["obs"]):
-            raise RuntimeError("replay is full")
         for k, v in zip(self.data, (obs, prev_action, reward, cont, is_first)):
             self.data[k][self.size] = v
         self.size += 1

@@ -82,7 +82,7 @@ class Args:
     log_every: int = arg(250, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: evaluate the model, no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "evaluate the --resume model, no training; unset flags as saved")
     run_dir: str = arg("", "output folder (default runs/splt__{dataset}__{seed}__{time})")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -542,9 +542,9 @@ def main(args):
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    state = torch.load(args.resume, map_location=device, weights_only=True) if args.resume else None
     if args.eval_only:  # the model alone: the data's statistics are in its buffers, no dataset to rebuild
-        model, opt = load_model(args.resume, device)[0], None
-        step = torch.load(args.resume, map_location="cpu", weights_only=True)["step"]
+        model, opt, step = load_model(args.resume, device)[0], None, state["step"]
         env_id = "CarFollowing-v0" if args.dataset == "car_following" else args.env_id
     else:  # the data, its windows and the model whose buffers hold the data's statistics
         data, env_id = load_data(args)
@@ -558,7 +558,6 @@ def main(args):
         print(f"{len(windows.episodes)} episodes, {len(windows.index)} transitions; "
               f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
     if args.resume and not args.eval_only:  # resume: the weights, the optimiser and the random states
-        state = torch.load(args.resume, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         step = state["step"]

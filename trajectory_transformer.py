@@ -92,8 +92,7 @@ class Args:
     log_every: int = arg(200, "updates between log lines")
     checkpoint_every: int = arg(1_000, "updates between checkpoints")
     resume: str = arg("", "checkpoint to continue training from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model in a new run folder, "
-                                 "no training; unset settings: the checkpoint's")
+    eval_only: bool = arg(False, "evaluate the --resume model, no training; unset flags as saved")
     run_dir: str = arg("", "output folder (default runs/trajectory_transformer__{dataset}__...)")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -133,12 +132,10 @@ class Block(nn.Module):
 
 
 class GPT(nn.Module):
-    """Tokens of D-dimensional transitions in, for each position the bins of the *next* token out.
-
-    `forward(bins, start, cache, goal)` takes new tokens (B, L) as bins (0..n_bins-1) at trajectory
-    positions start .. start+L-1 and returns logits (B, L, n_bins). With a `Cache` the new tokens
-    attend to its keys and are added to it; a goal's tokens (B, G) go in front of the trajectory
-    (with a cache: in its first call)."""
+    """Tokens of D-dimensional transitions in, for each position the bins of the *next* token out:
+    `forward(bins, start, cache, goal)` maps bins (B, L) at positions start .. start+L-1 to logits
+    (B, L, n_bins); with a `Cache`, the new tokens attend to its keys and join them; goal tokens
+    (B, G) go in front of the trajectory (with a cache: in its first call)."""
 
     def __init__(self, D, n_bins, block_size, n_layer, n_head, n_embd, dropout, goal_dim=0):
         super().__init__()
@@ -267,23 +264,20 @@ class Discretizer:
 
     def encode(self, x, dims=None):
         """x (..., len(dims)) -> bins; `dims`: the fitted dimensions x holds (default: all)."""
-        x = np.asarray(x, np.float64)
-        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        x, dims = np.asarray(x, np.float64), range(len(self.edges)) if dims is None else dims
         bins = np.stack([np.searchsorted(self.edges[d], x[..., i], side="right") - 1
                          for i, d in enumerate(dims)], -1)
         return np.clip(bins, 0, self.n_bins - 1)
 
     def decode(self, bins, dims=None):
-        bins = np.asarray(bins)
-        dims = np.arange(self.edges.shape[0]) if dims is None else np.asarray(dims)
+        bins, dims = np.asarray(bins), range(len(self.edges)) if dims is None else dims
         return np.stack([self.centers[d][bins[..., i]] for i, d in enumerate(dims)], -1)
 
 
 def episode_transitions(data, gamma, termination_penalty, goal_dims=None):
-    """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D).
-
-    With `goal_dims` (goal reaching), those observation dims are dropped from s and every step's
-    hindsight goal, the agent's final position of the episode, is returned beside it."""
+    """Split a D4RL dictionary into episodes of joined transitions [s, a, r, V] (float64, T x D);
+    with `goal_dims` (goal reaching) those dims leave s, and each episode's hindsight goal, the
+    agent's final position, is returned beside it."""
     episodes, goals = [], []
     for ep in envs.split_episodes(data):
         rewards = ep["rewards"].astype(np.float64) + termination_penalty * ep["terminals"]
@@ -335,8 +329,7 @@ class Windows:
 
 # ------------------------------------------------- loss and planning ------------------------------
 def tt_loss(logits, targets, mask, weights):
-    """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i.
-
+    """Weighted teacher-forced cross-entropy: sum_i w_i m_i CE(logits_i, target_i) / sum_i m_i;
     logits (B, L, n_bins) predict targets (B, L) (bins); mask (B, L): 0 on padding; weights (L,)."""
     ce = F.cross_entropy(logits.transpose(1, 2), targets, reduction="none")  # (B, L)
     return (ce * weights * mask).sum() / mask.sum().clamp(min=1)
@@ -361,12 +354,10 @@ def plan_score(rewards, gamma):
 @torch.no_grad()
 def beam_search(step, logits, cache, n_tokens, beam_width, placeholders=()):
     """Likelihood beam search: per episode the `beam_width` likeliest continuations of `n_tokens`.
-
-    `step(tokens (rows,), cache) -> logits (rows, n_bins)` feeds one token per row; row k * E + e is
-    beam k of episode e. `logits` (E, n_bins) is the prediction for each episode's first new token
-    and `cache` holds the prefixes. Tokens at the offsets `placeholders` (value tokens: no query
-    sees them) are fed as bin 0, unscored and unbranched. Returns tokens (E, beams, n_tokens)
-    sorted by log-likelihood, and those log-likelihoods (E, beams)."""
+    `step(tokens (rows,), cache) -> logits (rows, n_bins)` feeds a token per row (row k * E + e:
+    beam k of episode e); `logits` (E, n_bins) predicts each episode's first new token, `cache`
+    holds the prefixes; tokens at the offsets `placeholders` (values: no query sees them) are fed
+    as bin 0, unscored. Returns tokens (E, beams, n_tokens) and log-likelihoods, best first."""
     (E, n_bins), episode = logits.shape, torch.arange(len(logits), device=logits.device)
     logp_sum = torch.zeros(1, E, device=logits.device)  # (beams, E)
     seqs = torch.zeros(1, E, 0, dtype=torch.long, device=logits.device)
@@ -400,9 +391,9 @@ class Planner:
         return self.model(tokens[:, None], cache.next, cache)[:, -1]
 
     def prefix(self, contexts, obs, goals=None):
-        """Run the goals (E, G), each episode's real context (earlier transitions as bins, the same
-        number in every episode) and current state (E, N) into a cache of E rows; returns (logits
-        of the next token (E, n_bins), cache)."""
+        """Run the goals (E, G), each episode's real context (earlier transitions' bins, as many in
+        each episode) and state (E, N) into a cache of E rows; returns (next-token logits (E,
+        n_bins), cache)."""
         states = self.disc.encode(obs, dims=range(self.obs_dim))
         bins = np.stack([np.concatenate(list(c) + [s]) for c, s in zip(contexts, states)])
         x = torch.as_tensor(bins, device=self.device)
@@ -419,9 +410,9 @@ class Planner:
     @torch.no_grad()
     def imitate(self, contexts, obs, goals=None, horizon=None):
         """Imitation / goal reaching: per episode the first action (E, act_dim) of the likeliest
-        trajectory of `horizon` transitions (default --horizon) after the prefix, by beam search
-        over its action, reward and state tokens (`--decode beam`), or action tokens sampled one by
-        one after the inverse top-p cut (`--decode sample`)."""
+        `horizon` transitions (default --horizon) after the prefix: beam search over their action,
+        reward and state tokens (`--decode beam`), or sampled after the top-p cut (`--decode
+        sample`)."""
         logits, cache = self.prefix(contexts, obs, goals)
         if self.args.decode == "beam":  # a, r, V, s', ..., a, r, V: every token but the last state
             n = (horizon or self.args.horizon) * self.D - self.obs_dim
@@ -438,8 +429,8 @@ class Planner:
     @torch.no_grad()
     def plan(self, contexts, obs, horizon=None):
         """Offline RL (the reference's `beam_plan`): per episode the first action's bins (E,
-        act_dim) of the best beam, after planning `horizon` transitions (default --horizon;
-        evaluate() stops at the episode end)."""
+        act_dim) of the best beam over `horizon` transitions (default --horizon; evaluate() stops at
+        the end)."""
         args, H = self.args, horizon or self.args.horizon
         logits, cache = self.prefix(contexts, obs)
         E, episode = len(logits), torch.arange(len(logits), device=self.device)
@@ -531,10 +522,10 @@ def to_env_action(bins, disc, dims, space):
 
 
 def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.0):
-    """Returns per-episode returns and successes, and the number of env steps. The episodes run in
-    batches of `batch` env copies in step, the live ones planned together. CarFollowing-v0 follows
-    the planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
-    seeded 10_000 + i. A progress line at least every `every` seconds."""
+    """Per-episode returns and successes, and the env steps: batches of `batch` env copies in step,
+    the live ones planned together; CarFollowing-v0 as the planners' protocol (episode i seeded i,
+    the lead stops iff i is even), others seeded 10_000 + i; a progress line at least every `every`
+    s."""
     episodes, car = args.eval_episodes, env_id == "CarFollowing-v0"
     dims = range(obs_dim, obs_dim + planner.act_dim)  # the action's tokens
     copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]

@@ -96,8 +96,7 @@ class Args:
     log_every: int = arg(1_000, "environment steps between log lines")
     checkpoint_every: int = arg(10_000, "environment steps between checkpoints")
     resume: str = arg("", "checkpoint path to continue from (or to evaluate, with --eval-only)")
-    eval_only: bool = arg(False, "with --resume: evaluate the checkpoint's model, no training; unset "
-                                 "settings are the checkpoint's")
+    eval_only: bool = arg(False, "evaluate the --resume model, no training; unset flags as saved")
     run_dir: str = arg("", "output folder (default runs/transdreamer__{env}__{seed}__{time})")
     threads: int = arg(0, "CPU threads; 0: all cores (fastest idle); beside other jobs use 1")
 
@@ -140,9 +139,8 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """features -> mean of x. Images: a linear layer onto a half-resolution grid (it places small
-    sprites sooner than a deep stack of deconvolutions), one transposed conv up, one conv, in [0, 1]
-    units; vectors: an MLP."""
+    """features -> mean of x. Images: a Linear onto a half-resolution grid (it places small sprites
+    sooner than deep deconvolutions), a transposed conv, a conv, in [0, 1]; vectors: an MLP."""
 
     def __init__(self, feat_dim, obs_shape, depth, hidden):
         super().__init__()
@@ -212,8 +210,8 @@ class TSSM(nn.Module):
 
     def transformer(self, tokens, pos, allowed, cache=None, last=False):
         """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: each block's
-        earlier keys and values; `last`: the last position's output only. Returns outputs (B, L or
-        1, d) and the cache extended by the tokens."""
+        earlier keys and values; `last`: the last output only. Returns outputs (B, L or 1, d) and
+        the cache extended by the tokens."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
             x, present = block(x, allowed, None if cache is None else cache[i], last=last and i == len(self.blocks) - 1)
@@ -230,9 +228,8 @@ class TSSM(nn.Module):
 
     def context(self, z, prev_action, is_first):
         """h (B, T, d) of a window of latents z (B, T, z_dim), and its tokens' keys and values."""
-        B, T = z.shape[:2]
         tokens = self.token(torch.cat([z[:, :-1], prev_action[:, 1:]], -1))  # [z_t, a_t], t < T - 1
-        pos = torch.arange(T - 1, device=z.device).expand(B, -1)
+        pos = torch.arange(tokens.shape[1], device=z.device).expand(len(z), -1)
         out, kv = self.transformer(tokens, pos, episode_mask(is_first[:, :-1]))  # out[t] = h_{t+1}
         h = torch.cat([torch.zeros_like(out[:, :1]), out], 1) * (1 - is_first[..., None])  # h_0 = 0
         return {"h": h, "kv": kv}
@@ -240,8 +237,7 @@ class TSSM(nn.Module):
 
 def episode_mask(is_first):
     """(B, 1, L, L) attention mask of a window: step s sees s' iff s' <= s, both in one episode."""
-    episode = is_first.cumsum(1)  # episode index of each step inside the window
-    L = is_first.shape[1]
+    episode, L = is_first.cumsum(1), is_first.shape[1]  # each step's episode index in the window
     causal = torch.ones(L, L, dtype=torch.bool, device=is_first.device).tril()
     return (causal & (episode[:, :, None] == episode[:, None, :]))[:, None]
 
@@ -317,8 +313,7 @@ def lambda_return(rewards, values, discounts, lambda_):
 
     rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
     .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
-    discounted return bootstrapped with v_H.
-    """
+    discounted return bootstrapped with v_H."""
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
     # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
@@ -367,8 +362,7 @@ class TransDreamer(nn.Module):
         reward, cont and is_first, as Replay.sample gives them. Returns (loss, metrics, states)."""
         args, wm = self.args, self.wm
         obs = batch["obs"]
-        B, T = obs.shape[:2]
-        embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, E)
+        embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, obs.shape[:2])  # (B, T, E)
         states = wm.tssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
         target = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs
@@ -384,9 +378,8 @@ class TransDreamer(nn.Module):
         return loss, metrics, states
 
     def start_states(self, states, batch, rng):
-        """K random starts (b, t) with t <= T - 1 - H: their z_t, h_t, continuation, their real
-        history, and the keys and values of their window's first C = T - 1 - H tokens (all that a
-        start can see)."""
+        """K random starts (b, t), t <= T - 1 - H: z_t, h_t, continuation, real history, and the
+        keys and values of the window's first C = T - 1 - H tokens (all that a start can see)."""
         B, T = batch["is_first"].shape
         K, C = self.args.imag_starts, T - 1 - self.args.horizon
         b = torch.as_tensor(rng.integers(0, B, K), device=states["z"].device)
@@ -397,33 +390,28 @@ class TransDreamer(nn.Module):
                 "kv": [(k[b, :, :C].detach(), v[b, :, :C].detach()) for k, v in states["kv"]]}
 
     def imagine(self, start):
-        """Roll the TSSM forward `horizon` steps from the starts with actor actions, a token a step.
-
-        Context: the real tokens [z_s, a_s] of the same episode for s < t (a_s = prev_action[s+1]),
-        their keys and values in `start`. Step i appends [z, a] at position t + i to that key-value
-        cache and reads h_{t+i+1} from its output: the states of recomputing the whole sequence
-        every step (the reference's way), given current keys (update() recomputes them).
-        Returns feats (H+1, K, F) and per-step actions, log-probabilities and entropies (H, K, ...)."""
+        """Roll the TSSM `horizon` steps from the starts with actor actions, a token a step: step i
+        appends [z, a] at position t + i to the cache of the start's real history (its episode's
+        tokens s < t) and reads h_{t+i+1}, as recomputing the sequence would (the reference's way).
+        Returns feats (H+1, K, F) and per-step actions, log-probs and entropies (H, K, ...)."""
         tssm, t, C = self.wm.tssm, start["t"], start["z_hist"].shape[1]
         episode = start["is_first"].cumsum(1)  # (K, C + 1)
         same = episode[:, :C] == episode.gather(1, t[:, None])  # (K, C) the start's episode
         history = same & (torch.arange(C, device=t.device)[None] < t[:, None])  # (K, C) visible
         layers, h, z = start["kv"], start["h"], start["z"]  # per block: keys, values (K, nh, C, hs)
-        feats, actions, logps, ents = [torch.cat([h, z], -1)], [], [], []
+        feats, steps = [torch.cat([h, z], -1)], []
         for i in range(self.args.horizon):
             dist = self.actor.dist(feats[-1].detach())  # the actor sees the state, not its gradient
             action = dist.sample() if self.discrete else dist.rsample()  # rsample: backprop
-            logp = dist.log_prob(action)
+            logp = dist.log_prob(action)  # -logp: a tanh-Gaussian's entropy from one sample
             token = tssm.token(torch.cat([z, action], -1))[:, None]  # (K, 1, d) at position t + i
             allowed = torch.cat([history, history.new_ones(len(t), i + 1)], 1)[:, None, None]
             out, layers = tssm.transformer(token, t[:, None] + i, allowed, layers)
             h = out[:, -1]
             z = tssm.sample(tssm.prior_net(h))
             feats.append(torch.cat([h, z], -1))
-            actions.append(action)
-            logps.append(logp)
-            ents.append(dist.entropy() if self.discrete else -logp)  # tanh-Gaussian: one sample
-        return torch.stack(feats), torch.stack(actions), torch.stack(logps), torch.stack(ents)
+            steps.append((action, logp, dist.entropy() if self.discrete else -logp))
+        return torch.stack(feats), *map(torch.stack, zip(*steps))  # actions, log-probs, entropies
 
     def behaviour_loss(self, start):
         """Actor and critic losses (DreamerV2 eq. 5, 6) imagined from the N states of `start`, model frozen.
@@ -464,38 +452,29 @@ class TransDreamer(nn.Module):
         return metrics
 
     def initial_state(self, device, n=1):
-        """The acting state of n episodes: their real tokens [z_s, a_s] so far (n, 0, z_dim + A)
-        and the keys and values of all but the last token (None: none yet, or the window moved on)."""
-        return torch.zeros(n, 0, self.wm.tssm.z_dim + self.act_dim, device=device), None
+        """The acting state of n episodes: h_0 = 0, the real tokens [z_s, a_s] so far (n, 0, z_dim
+        + A) and their keys and values (None: none yet, or the window moved on)."""
+        tokens = torch.zeros(n, 0, self.wm.tssm.z_dim + self.act_dim, device=device)
+        return torch.zeros(n, self.args.deter, device=device), tokens, None
 
     @torch.no_grad()
     def act(self, obs, state, explore, action=None):
-        """Observe x_t (n, ...): z_t from the myopic posterior, h_t from the last T - 1 real tokens;
-        choose a_t (n, A), or execute `action` (A,) (the random prefill; the same random draws
-        either way), and return it with the state extended by [z_t, a_t] (the last T - 1 kept)."""
-        tssm = self.wm.tssm
+        """Observe x_t (n, ...): z_t from the myopic posterior, h_t from the state; choose a_t
+        (n, A), or execute `action` (A,) (the random prefill; the same draws either way). Returns
+        a_t and the state after [z_t, a_t]: h_{t+1} of the last T - 1 real tokens (one new)."""
+        (h, tokens, cache), tssm = state, self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training
-        h, cache = self.history_state(*state)
         feat = torch.cat([h, z], -1)
         chosen = self.actor.dist(feat).sample() if explore else self.actor.mode(feat)
         action = chosen if action is None else torch.as_tensor(action, device=z.device)[None]
-        tokens = torch.cat([state[0], torch.cat([z, action], -1)[:, None]], 1)
+        tokens = torch.cat([tokens, torch.cat([z, action], -1)[:, None]], 1)
         if tokens.shape[1] == self.args.seq_len:  # the window moves on: every position changes
-            return action, (tokens[:, 1:], None)
-        return action, (tokens, cache)
-
-    def history_state(self, tokens, cache=None):
-        """h after the real tokens (n, m, z_dim + A) at positions 0 .. m-1 (0 for m = 0), and their
-        keys and values; `cache` holds those of tokens[:, :-1], so that only the last one is new
-        (None: all are computed)."""
-        n, m = tokens.shape[:2]
-        if m == 0:
-            return torch.zeros(n, self.args.deter, device=tokens.device), None
-        new = tokens if cache is None else tokens[:, -1:]
-        causal = torch.ones(m, m, dtype=torch.bool, device=tokens.device).tril()[-new.shape[1]:]
-        pos = torch.arange(m - new.shape[1], m, device=tokens.device).expand(n, -1)
-        out, cache = self.wm.tssm.transformer(self.wm.tssm.token(new), pos, causal[None, None], cache, last=True)
-        return out[:, -1], cache
+            tokens, cache = tokens[:, 1:], None
+        m, new = tokens.shape[1], tokens if cache is None else tokens[:, -1:]
+        causal = torch.ones(m, m, dtype=torch.bool, device=z.device).tril()[-new.shape[1]:]
+        pos = torch.arange(m - new.shape[1], m, device=z.device).expand(len(z), -1)
+        out, cache = tssm.transformer(tssm.token(new), pos, causal[None, None], cache, last=True)
+        return action, (out[:, -1], tokens, cache)
 
 
 # ------------------------------------------------- data -------------------------------------------
@@ -506,14 +485,10 @@ class Replay:
     def __init__(self, capacity, obs_shape, obs_dtype, act_dim):
         self.data = {"obs": np.zeros((capacity, *obs_shape), obs_dtype),
                      "prev_action": np.zeros((capacity, act_dim), np.float32),
-                     "reward": np.zeros(capacity, np.float32),
-                     "cont": np.zeros(capacity, np.float32),
-                     "is_first": np.zeros(capacity, np.float32)}
+                     **{k: np.zeros(capacity, np.float32) for k in ("reward", "cont", "is_first")}}
         self.size = 0
 
     def add(self, obs, prev_action, reward, cont, is_first):
-        if self.size == len(self.data["obs"]):
-            raise RuntimeError("replay is full")
         for k, v in zip(self.data, (obs, prev_action, reward, cont, is_first)):
             self.data[k][self.size] = v
         self.size += 1

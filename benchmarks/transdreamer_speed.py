@@ -139,7 +139,7 @@ def acting_and_evaluation():
             def episode():
                 state = agent.initial_state("cpu")
                 for _ in range(100):
-                    state = agent.act(frame, state if keep else (state[0], None), explore=False)[1]
+                    state = agent.act(frame, state if keep else (*state[:2], None), explore=False)[1]
             ms[name] = timed(episode, 5) / 100
         print(f"TSSM acting per env step (100-step episode, T = {seq_len}): cached {ms['cached']:.2f} ms, "
               f"recomputed {ms['recomputed']:.2f} ms: x{ms['recomputed'] / ms['cached']:.2f}")

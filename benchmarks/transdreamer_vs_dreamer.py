@@ -161,9 +161,13 @@ def _tssm_open_loop(agent, observed, actions, n, decode, device):
     posterior's mode on the `observed` embeddings, then the prior's mode; each [z_t, a_t] becomes a token."""
     import torch
 
-    tssm, history, frames = agent.wm.tssm, agent.initial_state(device)[0], []
+    tssm, history, frames = agent.wm.tssm, agent.initial_state(device)[1], []
     for t in range(n):
-        h = agent.history_state(history[:, -(agent.args.seq_len - 1):])[0]
+        tokens = history[:, -(agent.args.seq_len - 1):]
+        m = tokens.shape[1]
+        causal = torch.ones(m, m, dtype=torch.bool, device=device).tril()[None, None]
+        pos = torch.arange(m, device=device)[None]
+        h = tssm.transformer(tssm.token(tokens), pos, causal)[0][:, -1] if m else torch.zeros(1, tssm.deter)
         z = tssm.sample(tssm.post_net(observed[t]) if t < len(observed) else tssm.prior_net(h), mode=True)
         frames.append(decode(h, z))
         if t < len(actions):

@@ -315,7 +315,7 @@ def test_acting_keeps_the_last_context_tokens():
     for t in range(12):
         action, history = agent.act(batch["obs"][:1, t % 10], history, explore=True)
         assert action.shape == (1, 4) and action.sum() == 1
-    assert history[0].shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
+    assert history[1].shape == (1, TINY["seq_len"] - 1, agent.wm.tssm.z_dim + 4)
 
 
 def test_reward_windows_hold_a_paying_row_and_share_zero_is_uniform():
@@ -644,22 +644,19 @@ def test_posterior_states_are_samples_not_the_mode():
 
 
 def test_acting_with_the_cache_equals_recomputing_the_history_every_step():
-    # three episodes at once for 25 steps (the window of T - 1 = 9 tokens fills, then moves on): the cached h at each
-    # step must be the output of a transformer run from scratch over the last tokens at positions 0 .. m-1
+    # three episodes at once for 25 steps (the window of T - 1 = 9 tokens fills, then moves on): h after each step
+    # must be the output of a transformer run from scratch over the last tokens at positions 0 .. m-1
     agent, batch = _agent_and_batch()
     state, tssm = agent.initial_state("cpu", 3), agent.wm.tssm
+    assert state[0].shape == (3, TINY["deter"]) and state[0].abs().sum() == 0 and state[2] is None  # h_0 = 0
     for t in range(25):
-        tokens = state[0]
-        h, _ = agent.history_state(*state)
-        m = tokens.shape[1]
-        assert m == min(t, TINY["seq_len"] - 1) and (state[1] is None) == (t <= 1 or t >= TINY["seq_len"])
-        if m:
-            causal = torch.ones(m, m, dtype=torch.bool).tril()[None, None]
-            recomputed = tssm.transformer(tssm.token(tokens), torch.arange(m).expand(3, -1), causal)[0][:, -1]
-            torch.testing.assert_close(h, recomputed, atol=1e-5, rtol=1e-5)
-        else:
-            assert h.abs().sum() == 0
         action, state = agent.act(batch["obs"][:3, t % 10], state, explore=True)
+        h, tokens, cache = state
+        m = tokens.shape[1]
+        assert m == min(t + 1, TINY["seq_len"] - 1) and all(k.shape[2] == m for k, _ in cache)  # the kept keys
+        causal = torch.ones(m, m, dtype=torch.bool).tril()[None, None]
+        recomputed = tssm.transformer(tssm.token(tokens), torch.arange(m).expand(3, -1), causal)[0][:, -1]
+        torch.testing.assert_close(h, recomputed, atol=1e-5, rtol=1e-5)
 
 
 def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
@@ -671,8 +668,8 @@ def test_acting_history_ends_with_the_token_of_z_t_and_a_t():
         action, history = agent.act(obs, history, explore=False)
         torch.manual_seed(t)  # act samples z_t first: the same draw
         z = agent.wm.tssm.sample(agent.wm.tssm.post_net(agent.wm.encoder(obs)))
-        torch.testing.assert_close(history[0][:, -1], torch.cat([z, action], -1))
-        assert history[0].shape[1] == t + 1
+        torch.testing.assert_close(history[1][:, -1], torch.cat([z, action], -1))
+        assert history[1].shape[1] == t + 1
 
 
 def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatch):
@@ -680,7 +677,7 @@ def test_main_resets_the_acting_state_and_stores_reset_rows(tmp_path, monkeypatc
 
     def recording(self, obs, history, explore, action=None):
         if explore:
-            calls.append(history[0].shape[1])
+            calls.append(history[1].shape[1])
         return act(self, obs, history, explore, action)
 
     monkeypatch.setattr(td.TransDreamer, "act", recording)
@@ -986,8 +983,8 @@ def test_an_executed_action_replaces_the_chosen_one_in_the_last_token():
     torch.manual_seed(3)
     action, given = agent.act(batch["obs"][:1, 0], agent.initial_state("cpu"), explore=True, action=executed)
     z_dim = agent.wm.tssm.z_dim
-    torch.testing.assert_close(given[0][:, -1, :z_dim], free[0][:, -1, :z_dim])  # the same z_t, the same draws
-    torch.testing.assert_close(given[0][:, -1, z_dim:], torch.as_tensor(executed)[None])
+    torch.testing.assert_close(given[1][:, -1, :z_dim], free[1][:, -1, :z_dim])  # the same z_t, the same draws
+    torch.testing.assert_close(given[1][:, -1, z_dim:], torch.as_tensor(executed)[None])
     torch.testing.assert_close(action, torch.as_tensor(executed)[None])
     after_given = torch.rand(3)
     torch.manual_seed(3)
