@@ -452,8 +452,8 @@ class TransDreamer(nn.Module):
         return metrics
 
     def initial_state(self, device, n=1):
-        """The acting state of n episodes: h_0 = 0, the real tokens [z_s, a_s] so far (n, 0, z_dim
-        + A) and their keys and values (None: none yet, or the window moved on)."""
+        """The acting state of n episodes: h, the real tokens [z_s, a_s] so far (n, m, z_dim + A)
+        and their keys and values; at the start h_0 = 0, no tokens (m = 0) and no keys (None)."""
         tokens = torch.zeros(n, 0, self.wm.tssm.z_dim + self.act_dim, device=device)
         return torch.zeros(n, self.args.deter, device=device), tokens, None
 
