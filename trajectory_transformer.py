@@ -391,9 +391,9 @@ class Planner:
         return self.model(tokens[:, None], cache.next, cache)[:, -1]
 
     def prefix(self, contexts, obs, goals=None):
-        """Run the goals (E, G), each episode's real context (earlier transitions' bins, as many in
-        each episode) and state (E, N) into a cache of E rows; returns (next-token logits (E,
-        n_bins), cache)."""
+        """Run the goals (E, G), each episode's real context (earlier transitions as bins, the same
+        number in every episode) and current state (E, N) into a cache of E rows; returns (logits
+        of the next token (E, n_bins), cache)."""
         states = self.disc.encode(obs, dims=range(self.obs_dim))
         bins = np.stack([np.concatenate(list(c) + [s]) for c, s in zip(contexts, states)])
         x = torch.as_tensor(bins, device=self.device)
@@ -410,9 +410,9 @@ class Planner:
     @torch.no_grad()
     def imitate(self, contexts, obs, goals=None, horizon=None):
         """Imitation / goal reaching: per episode the first action (E, act_dim) of the likeliest
-        `horizon` transitions (default --horizon) after the prefix: beam search over their action,
-        reward and state tokens (`--decode beam`), or sampled after the top-p cut (`--decode
-        sample`)."""
+        trajectory of `horizon` transitions (default --horizon) after the prefix, by beam search
+        over its action, reward and state tokens (`--decode beam`), or action tokens sampled one by
+        one after the inverse top-p cut (`--decode sample`)."""
         logits, cache = self.prefix(contexts, obs, goals)
         if self.args.decode == "beam":  # a, r, V, s', ..., a, r, V: every token but the last state
             n = (horizon or self.args.horizon) * self.D - self.obs_dim
@@ -429,8 +429,8 @@ class Planner:
     @torch.no_grad()
     def plan(self, contexts, obs, horizon=None):
         """Offline RL (the reference's `beam_plan`): per episode the first action's bins (E,
-        act_dim) of the best beam over `horizon` transitions (default --horizon; evaluate() stops at
-        the end)."""
+        act_dim) of the best beam, after planning `horizon` transitions (default --horizon;
+        evaluate() stops at the episode end)."""
         args, H = self.args, horizon or self.args.horizon
         logits, cache = self.prefix(contexts, obs)
         E, episode = len(logits), torch.arange(len(logits), device=self.device)
@@ -522,10 +522,10 @@ def to_env_action(bins, disc, dims, space):
 
 
 def evaluate(planner, env_id, args, obs_dim, goal_dims=None, batch=10, every=30.0):
-    """Per-episode returns and successes, and the env steps: batches of `batch` env copies in step,
-    the live ones planned together; CarFollowing-v0 as the planners' protocol (episode i seeded i,
-    the lead stops iff i is even), others seeded 10_000 + i; a progress line at least every `every`
-    s."""
+    """Returns per-episode returns and successes, and the number of env steps. The episodes run in
+    batches of `batch` env copies in step, the live ones planned together. CarFollowing-v0 follows
+    the planners' protocol (episode i seeded with i, the lead stops iff i is even); other envs are
+    seeded 10_000 + i. A progress line at least every `every` seconds."""
     episodes, car = args.eval_episodes, env_id == "CarFollowing-v0"
     dims = range(obs_dim, obs_dim + planner.act_dim)  # the action's tokens
     copies = [envs.make_env(env_id) for _ in range(min(batch, episodes))]

@@ -461,7 +461,7 @@ class TransDreamer(nn.Module):
     def act(self, obs, state, explore, action=None):
         """Observe x_t (n, ...): z_t from the myopic posterior, h_t from the state; choose a_t
         (n, A), or execute `action` (A,) (the random prefill; the same draws either way). Returns
-        a_t and the state after [z_t, a_t]: h_{t+1} of the last T - 1 real tokens (one new)."""
+        a_t and the state after [z_t, a_t]: h_{t+1} (the transformer runs the new token only)."""
         (h, tokens, cache), tssm = state, self.wm.tssm
         z = tssm.sample(tssm.post_net(self.wm.encoder(obs)))  # sampled, as in training
         feat = torch.cat([h, z], -1)

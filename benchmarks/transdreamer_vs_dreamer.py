@@ -167,7 +167,9 @@ def _tssm_open_loop(agent, observed, actions, n, decode, device):
         m = tokens.shape[1]
         causal = torch.ones(m, m, dtype=torch.bool, device=device).tril()[None, None]
         pos = torch.arange(m, device=device)[None]
-        h = tssm.transformer(tssm.token(tokens), pos, causal)[0][:, -1] if m else torch.zeros(1, tssm.deter)
+        h = torch.zeros(1, tssm.deter, device=device)  # h_0
+        if m:
+            h = tssm.transformer(tssm.token(tokens), pos, causal)[0][:, -1]
         z = tssm.sample(tssm.post_net(observed[t]) if t < len(observed) else tssm.prior_net(h), mode=True)
         frames.append(decode(h, z))
         if t < len(actions):
