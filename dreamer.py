@@ -463,14 +463,6 @@ class Replay:
         idx = starts[:, None] + np.arange(seq_len)  # (B, T)
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
 
-    def state_dict(self):
-        return {k: torch.from_numpy(v[:self.size].copy()) for k, v in self.data.items()}
-
-    def load_state_dict(self, state):
-        self.size = len(state["obs"])
-        for k, v in state.items():
-            self.data[k][:self.size] = v.numpy()
-
 
 def to_env_action(action, space):
     """Agent action (A,) or (1, A) (one-hot, or in [-1, 1]) -> the env's action."""
@@ -551,8 +543,9 @@ CSV_FIELDS = ["step", "updates", "episodes", "wall_min", "sps", "train_return", 
 
 def save_checkpoint(path, agent, replay, counters, rng):
     rngs = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate()}
+    rows = {k: torch.from_numpy(v[:replay.size].copy()) for k, v in replay.data.items()}  # the filled rows
     state = {"agent": agent.state_dict(), "rng": rngs, "opts": {k: o.state_dict() for k, o in agent.opts.items()},
-             "replay": replay.state_dict(), "counters": counters, "args": dataclasses.asdict(agent.args)}
+             "replay": rows, "counters": counters, "args": dataclasses.asdict(agent.args)}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
@@ -562,7 +555,9 @@ def load_checkpoint(path, agent, replay, rng):
     agent.load_state_dict(state["agent"])
     for k, o in agent.opts.items():
         o.load_state_dict(state["opts"][k])
-    replay.load_state_dict(state["replay"])
+    replay.size = len(state["replay"]["obs"])
+    for k, v in state["replay"].items():
+        replay.data[k][:replay.size] = v.numpy()
     rng.bit_generator.state = state["rng"]["numpy"]
     torch.set_rng_state(state["rng"]["torch"])
     random.setstate(state["rng"]["python"])

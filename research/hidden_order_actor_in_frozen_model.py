@@ -138,7 +138,9 @@ def main():
     adam = lambda module, lr: torch.optim.AdamW(module.parameters(), lr, eps=1e-5, weight_decay=1e-6)
     agent.opts = {"actor": adam(agent.actor, a.actor_lr), "critic": adam(agent.critic, a.critic_lr)}
     windows = dreamer.Replay(len(replay["obs"]), replay["obs"].shape[1:], np.uint8, agent.act_dim)
-    windows.load_state_dict(replay)
+    for k, v in replay.items():  # the checkpoint's replay rows
+        windows.data[k][:] = v.numpy()
+    windows.size = len(replay["obs"])
     print(f"actor entropy {a.actor_entropy}, lr {a.actor_lr}, unimix {a.actor_unimix}, gamma {a.gamma}")
     for update in range(flags.updates + 1):
         if update % 250 == 0:

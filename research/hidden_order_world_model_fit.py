@@ -101,7 +101,9 @@ def run_replay(module, state, held_out):
     for rows in (slice(0, firsts[-held_out]), slice(firsts[-held_out], len(data["obs"]))):  # cut at an episode start
         replay = module.Replay(rows.stop - rows.start, data["obs"].shape[1:], data["obs"].dtype,
                                data["prev_action"].shape[1])
-        replay.load_state_dict({k: torch.from_numpy(v[rows]) for k, v in data.items()})
+        for k, v in data.items():
+            replay.data[k][:] = v[rows]
+        replay.size = rows.stop - rows.start
         parts.append((replay, kinds[rows]))
     return parts
 
