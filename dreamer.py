@@ -692,7 +692,6 @@ NON_NEGATIVE = ["seed", "pretrain", "threads", "kl_free", "kl_scale", "actor_ent
 POSITIVE = [f.name for f in dataclasses.fields(Args) if f.type is int and f.name not in NON_NEGATIVE]
 CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric"),
            "latent": ("categorical", "gaussian")}
-
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"),
          (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),

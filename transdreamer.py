@@ -733,7 +733,6 @@ def flag(name):
 NON_NEGATIVE = ["seed", "pretrain", "threads", "kl_free", "kl_scale", "actor_entropy", "eta_reward", "eta_cont"]
 POSITIVE = [f.name for f in dataclasses.fields(Args) if f.type is int and f.name not in NON_NEGATIVE]
 CHOICES = {"device": ("auto", "cpu", "cuda"), "view": ("full", "egocentric")}
-
 RULES = [([f.name for f in dataclasses.fields(Args) if f.type is float], np.isfinite, "finite"),
          (POSITIVE, lambda v: v >= 1, "at least 1"),
          (("model_lr", "actor_lr", "critic_lr"), lambda v: v > 0, "positive"),
