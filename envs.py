@@ -282,9 +282,9 @@ def car_following_dataset(num_steps=100_000, seed=0, headway=None):
     return collect_dataset(CarFollowing(), policy, num_steps, seed)
 
 
-def car_following_protocol(policy, num_episodes=100, report=None):
+def car_following_protocol(policy, num_episodes=100):
     """The planners' protocol: episode i is seeded with i, its lead stops iff i is even; (returns, crashed).
-    `policy(obs) -> action` may have a `reset()` called before each episode; `report(returns, crashed)` after each."""
+    `policy(obs) -> action` may have a `reset()`, called before each episode."""
     env, returns, crashed = CarFollowing(), [], []
     for i in range(num_episodes):
         obs, _ = env.reset(seed=i, options={"lead_stops": i % 2 == 0})
@@ -295,8 +295,6 @@ def car_following_protocol(policy, num_episodes=100, report=None):
             total, done = total + r, terminated or truncated
         returns.append(total)
         crashed.append(bool(terminated))
-        if report:
-            report(returns, crashed)
     return returns, crashed
 
 
