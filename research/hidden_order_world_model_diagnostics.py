@@ -105,7 +105,7 @@ def reward_heads(algo, agent, memory, next_obs, samples=32):
         h_next, z_post, _, prior = agent.wm.rssm.obs_step(h, z, action, agent.wm.encoder(next_obs))
     else:
         tssm = agent.wm.tssm
-        h_next = memory[0]  # act computed h_t+1 after the token [z_t, a_t]
+        h_next = memory[0]  # act computed h_{t+1} after the token [z_t, a_t]
         z_post, prior = tssm.sample(tssm.post_net(agent.wm.encoder(next_obs))), tssm.prior_net(h_next)
     core = agent.wm.rssm if algo == "dreamer" else agent.wm.tssm  # both sample z from prior statistics
     z_prior = core.sample(prior.expand(samples, -1))
