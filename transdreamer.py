@@ -209,9 +209,8 @@ class TSSM(nn.Module):
         return z.flatten(-2)
 
     def transformer(self, tokens, pos, allowed, cache=None, last=False):
-        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: each block's
-        earlier keys and values; `last`: the last output only. Returns outputs (B, L or 1, d) and
-        the cache extended by the tokens."""
+        """tokens (B, L, d) at positions pos (B, L); allowed (B, 1, L, S); cache: the blocks' keys
+        and values so far; `last`: the last output only. Returns (B, L or 1, d), the new cache."""
         x, layers = tokens + self.pos[pos], []
         for i, block in enumerate(self.blocks):
             x, present = block(x, allowed, None if cache is None else cache[i], last=last and i == len(self.blocks) - 1)
@@ -287,14 +286,11 @@ def straight_through_sample(logits):
 
 
 def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
-    """KL balancing with free nats (DreamerV2 eq. 2, used by TransDreamer between q(z_t | x_t) and
-    p(z_t | h_t)):
-
+    """KL balancing with free nats (DreamerV2 eq. 2) between q(z_t | x_t) and p(z_t | h_t):
         loss = balance * max(mean KL(sg(q) || p), free) + (1 - balance) * max(mean KL(q || sg(p)), free)
-
-    `post` and `prior` are logits (..., stoch * classes). Both terms have the value of KL(q || p);
-    the prior receives `balance` and the posterior `1 - balance` of the gradient; below `free` nats
-    the mean is clamped and passes no gradient. Returns (loss, mean KL value)."""
+    post, prior: logits (..., stoch * classes). Both terms have the value of KL(q || p); the prior
+    gets `balance` and the posterior `1 - balance` of the gradient; below `free` nats a term is
+    clamped and passes no gradient. Returns (loss, mean KL value)."""
     def kl(q, p):
         dist = lambda x: td.Independent(td.OneHotCategorical(logits=x.reshape(*x.shape[:-1], -1, classes)), 1)
         return td.kl_divergence(dist(q), dist(p)).mean()
@@ -306,14 +302,10 @@ def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
 
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
-    R_{t+1}), R_H = v_H.
-
-    Indexing as DreamerV3: r_t and d_t are predicted at s_{t+1}, so R_t pairs with pi(s_t)
-    (DreamerV2's code shifts instead: reward[:-1], disc[:-1], target[1:]).
-
-    rewards and discounts: (H, ...) for the transitions s_t -> s_{t+1}; values: (H + 1, ...) for s_0
-    .. s_H. Returns (H, ...). lambda = 0 gives one-step targets r_t + d_t v_{t+1}; lambda = 1 the
-    discounted return bootstrapped with v_H."""
+    R_{t+1}), R_H = v_H. rewards, discounts (H, ...): the transitions s_t -> s_{t+1}, predicted at
+    s_{t+1} (as DreamerV3: R_t pairs with pi(s_t); DreamerV2's code shifts reward[:-1], target[1:]);
+    values (H + 1, ...): s_0 .. s_H. Returns (H, ...). lambda = 0: one-step targets r_t + d_t
+    v_{t+1}; lambda = 1: the discounted return bootstrapped with v_H."""
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
     # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
@@ -360,8 +352,7 @@ class TransDreamer(nn.Module):
     def world_model_loss(self, batch):
         """TSSM negative ELBO of a (B, T) window, all steps at once: `batch` holds obs, prev_action,
         reward, cont and is_first, as Replay.sample gives them. Returns (loss, metrics, states)."""
-        args, wm = self.args, self.wm
-        obs = batch["obs"]
+        args, wm, obs = self.args, self.wm, batch["obs"]
         embed = wm.encoder(obs.flatten(0, 1)).unflatten(0, obs.shape[:2])  # (B, T, E)
         states = wm.tssm.observe(embed, batch["prev_action"], batch["is_first"])
         feat = torch.cat([states["h"], states["z"]], -1)  # (B, T, F)
@@ -370,8 +361,7 @@ class TransDreamer(nn.Module):
         recon = 0.5 * (wm.decoder(feat) - target).pow(2).flatten(2).sum(-1).mean()
         reward = 0.5 * (wm.reward(feat).squeeze(-1) - batch["reward"]).pow(2).mean()
         cont = F.binary_cross_entropy_with_logits(wm.cont(feat).squeeze(-1), batch["cont"])
-        kl, kl_value = kl_loss(states["post"], states["prior"], args.kl_balance, args.kl_free,
-                               args.classes)
+        kl, kl_value = kl_loss(states["post"], states["prior"], args.kl_balance, args.kl_free, args.classes)
         loss = recon + args.eta_reward * reward + args.eta_cont * cont + args.kl_scale * kl
         metrics = {"model_loss": loss.item(), "recon_loss": recon.item(),
                    "reward_loss": reward.item(), "cont_loss": cont.item(), "kl": kl_value.item()}
@@ -445,11 +435,10 @@ class TransDreamer(nn.Module):
         actor_loss, critic_loss, behaviour = self.behaviour_loss(self.start_states(states, batch, rng))
         self._step("actor", actor_loss, self.actor)
         self._step("critic", critic_loss, self.critic)
-        metrics.update(behaviour)
         if self.updates % self.args.target_every == 0:
             self.target_critic.load_state_dict(self.critic.state_dict())
         self.updates += 1
-        return metrics
+        return {**metrics, **behaviour}
 
     def initial_state(self, device, n=1):
         """The acting state of n episodes: h, the real tokens [z_s, a_s] so far (n, m, z_dim + A)
@@ -709,8 +698,7 @@ def main(args):
             writer.add_scalar("charts/SPS", sps, step)
             mean_return = np.mean(recent_returns) if recent_returns else float("nan")
             parts = [f"step {step}", f"updates {agent.updates}", f"return {mean_return:.2f}"]
-            # a NaN success (an env without one) is not shown
-            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]
+            parts += [f"{k} {v:.2f}" for k, v in pending_eval.items() if not np.isnan(v)]  # NaN: the env has none
             parts += [f"model {metrics['model_loss']:.2f}"] if metrics else []
             print(" | ".join(parts + [f"{sps:.0f} steps/s"]), flush=True)
             recent_returns, pending_eval = [], {}
@@ -757,8 +745,7 @@ def validate(args):
     top = os.path.abspath(args.run_dir or "runs")  # the folder or its nearest existing parent
     while not os.path.exists(top):
         top = os.path.dirname(top)
-    require(os.path.isdir(top) and os.access(top, os.W_OK),
-            f"--run-dir: {top} is not a writable folder")
+    require(os.path.isdir(top) and os.access(top, os.W_OK), f"--run-dir: {top} is not a writable folder")
     earlier = args.run_dir and os.path.isfile(os.path.join(args.run_dir, "config.json"))
     ours = os.path.abspath(os.path.dirname(args.resume)) == os.path.abspath(args.run_dir)
     require(not earlier or args.resume and ours and not args.eval_only, f"--run-dir {args.run_dir}"

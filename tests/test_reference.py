@@ -11,7 +11,7 @@ import tokenize
 import pytest
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-LIMITS = {"dreamer.py": 789, "transdreamer.py": 833, "trajectory_transformer.py": 836, "splt.py": 781}  # no longer
+LIMITS = {"dreamer.py": 785, "transdreamer.py": 820, "trajectory_transformer.py": 836, "splt.py": 781}  # no longer
 PAGES = ["docs/dreamer.md", "docs/transdreamer.md", "docs/trajectory_transformer.md", "docs/splt.md"]
 # what `diff dreamer.py transdreamer.py` must not show: the agent around the world model is one text
 SHARED = ["mlp", "Encoder", "Decoder", "Actor", "straight_through_sample", "lambda_return", "frozen", "Replay",
