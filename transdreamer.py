@@ -303,9 +303,9 @@ def kl_loss(post, prior, balance=0.8, free=0.0, classes=16):
 def lambda_return(rewards, values, discounts, lambda_):
     """TD(lambda) targets (DreamerV2 eq. 4): R_t = r_t + d_t ((1 - lambda) v_{t+1} + lambda
     R_{t+1}), R_H = v_H. rewards, discounts (H, ...): the transitions s_t -> s_{t+1}, predicted at
-    s_{t+1} (as DreamerV3: R_t pairs with pi(s_t); DreamerV2's code shifts reward[:-1], target[1:]);
-    values (H + 1, ...): s_0 .. s_H. Returns (H, ...). lambda = 0: one-step targets r_t + d_t
-    v_{t+1}; lambda = 1: the discounted return bootstrapped with v_H."""
+    s_{t+1} (as DreamerV3: R_t pairs with pi(s_t); DreamerV2's code shifts: reward[:-1], disc[:-1],
+    target[1:]); values (H + 1, ...): s_0 .. s_H. Returns (H, ...). lambda = 0: one-step targets
+    r_t + d_t v_{t+1}; lambda = 1: the discounted return bootstrapped with v_H."""
     assert values.shape[0] == rewards.shape[0] + 1 and rewards.shape == discounts.shape, "values: H + 1"
     # backwards from the bootstrap R_H = v_H
     returns, R = [], values[-1]
